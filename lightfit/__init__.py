@@ -1,0 +1,36 @@
+"""lightfit: inverse lighting in JAX.
+
+Given photographs of an object whose mesh, camera and material are known, recover the lights that lit it.
+The public surface is re-exported here; modules are free to change behind it.
+"""
+
+from lightfit.effects import Effects, traced_primitives, traced_terms
+from lightfit.numerics import safe_norm, safe_normalize, safe_pow
+from lightfit.raster import GBuffer, Surface, concatenate_gbuffers, rasterize
+from lightfit.render import render, render_gbuffer
+from lightfit.scene import (
+    AmbientLight,
+    AreaLight,
+    Camera,
+    DirectionalLight,
+    InvalidSceneError,
+    LightRig,
+    Material,
+    Mesh,
+    PointLight,
+    Scene,
+    area_light_axes,
+    intrinsics,
+)
+from lightfit.sensor import Sensor, linear_to_srgb, srgb_to_linear
+from lightfit.shading import area_light_samples, shade, shade_surface
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AmbientLight", "AreaLight", "Camera", "DirectionalLight", "Effects", "GBuffer", "InvalidSceneError",
+    "LightRig", "Material", "Mesh", "PointLight", "Scene", "Sensor", "Surface", "area_light_axes",
+    "area_light_samples", "concatenate_gbuffers", "intrinsics", "linear_to_srgb", "rasterize", "render",
+    "render_gbuffer", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
+    "traced_primitives", "traced_terms", "__version__",
+]

@@ -1,0 +1,71 @@
+"""Numerically safe primitives: the one place where zero vectors, ``0**n`` and large exponents are handled.
+
+Every function here has finite values *and* finite gradients for every finite input, which is what lets the
+shader be differentiated at grazing angles, for lights behind the surface and for shininess up to ``1e4``.
+The pattern is the "double where": the unsafe branch is fed a harmless input wherever it would be selected
+away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf = nan``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+# Squared norms below this are treated as zero vectors. Far below any geometric length in this library
+# (scenes are O(1) in size) yet well above float32's smallest normal number (~1e-38).
+_TINY_SQUARED_NORM = 1e-30
+# Bases at or below this give exactly zero in `safe_pow`; log(1e-30) * n stays finite for every n we allow.
+_TINY_BASE = 1e-30
+
+
+def safe_norm(v: Float[ArrayLike, "... 3"], axis: int = -1) -> Float[Array, "..."]:
+    """Euclidean norm along ``axis`` whose gradient at the zero vector is zero instead of NaN."""
+    v = jnp.asarray(v)
+    squared = jnp.sum(v * v, axis=axis)
+    nonzero = squared > _TINY_SQUARED_NORM
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
+
+
+def safe_normalize(v: Float[ArrayLike, "... 3"], axis: int = -1) -> Float[Array, "... 3"]:
+    """``v / |v|`` along ``axis``; the zero vector maps to the zero vector (with zero gradient)."""
+    v = jnp.asarray(v)
+    squared = jnp.sum(v * v, axis=axis, keepdims=True)
+    nonzero = squared > _TINY_SQUARED_NORM
+    inv_norm = jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
+    return v * inv_norm
+
+
+def safe_pow(base: Float[ArrayLike, "..."], exponent: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """``max(base, 0) ** exponent`` for ``exponent > 0``, finite in value and gradient everywhere.
+
+    Computed as ``exp(exponent * log(base))`` on the positive part, so it is accurate for exponents up to
+    ``1e4`` (where ``x**n`` underflows gracefully to 0) and its derivative in ``exponent``, ``x**n log x``,
+    is defined. Bases ``<= 1e-30`` give exactly 0 with zero gradient.
+    """
+    base = jnp.asarray(base)
+    positive = base > _TINY_BASE
+    safe_base = jnp.where(positive, base, 1.0)
+    return jnp.where(positive, jnp.exp(exponent * jnp.log(safe_base)), 0.0)
+
+
+def clamp01(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """Clip to ``[0, 1]`` (gradient 1 inside, 0 outside)."""
+    return jnp.clip(x, 0.0, 1.0)
+
+
+def positive_part(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """``max(x, 0)``: the cosine clamp of every shading term."""
+    return jnp.maximum(x, 0.0)
+
+
+def safe_divide(numerator: Float[ArrayLike, "..."], denominator: Float[ArrayLike, "..."],
+                fallback: float = 0.0) -> Float[Array, "..."]:
+    """``numerator / denominator`` where the denominator is non-zero, ``fallback`` (zero gradient) elsewhere."""
+    denominator = jnp.asarray(denominator)
+    nonzero = denominator != 0
+    return jnp.where(nonzero, numerator / jnp.where(nonzero, denominator, 1.0), fallback)
+
+
+def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Array, "..."]:
+    """Dot product over the last axis, broadcasting leading axes."""
+    return jnp.sum(jnp.asarray(a) * jnp.asarray(b), axis=-1)

@@ -1,0 +1,67 @@
+"""Sensor model: linear radiance to the pixel values a camera records.
+
+``pixel = encode(clip(exposure * radiance, 0, 1))`` where ``encode`` is the sRGB transfer curve or the identity.
+Noise (shot, read, quantization) is not part of the forward model; `data_synth` adds it after this step, and the
+fit excludes pixels that clipped.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from lightfit.numerics import clamp01, safe_pow
+
+_SRGB_LINEAR_KNEE = 0.0031308  # linear value where the sRGB curve switches from linear to the power law
+_SRGB_ENCODED_KNEE = 0.04045  # the same point on the encoded side
+
+
+def linear_to_srgb(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """IEC 61966-2-1 sRGB encoding of linear values in ``[0, 1]`` (differentiable, finite gradient at 0)."""
+    x = jnp.asarray(x)
+    power = 1.055 * safe_pow(jnp.maximum(x, _SRGB_LINEAR_KNEE), 1.0 / 2.4) - 0.055
+    return jnp.where(x <= _SRGB_LINEAR_KNEE, 12.92 * x, power)
+
+
+def srgb_to_linear(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """Inverse of `linear_to_srgb` for encoded values in ``[0, 1]``."""
+    x = jnp.asarray(x)
+    power = safe_pow((jnp.maximum(x, _SRGB_ENCODED_KNEE) + 0.055) / 1.055, 2.4)
+    return jnp.where(x <= _SRGB_ENCODED_KNEE, x / 12.92, power)
+
+
+def linear_to_srgb_np(x: np.ndarray) -> np.ndarray:
+    """Host (NumPy) version of `linear_to_srgb`, for file I/O."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= _SRGB_LINEAR_KNEE, 12.92 * x, 1.055 * np.maximum(x, _SRGB_LINEAR_KNEE) ** (1 / 2.4) - 0.055)
+
+
+def srgb_to_linear_np(x: np.ndarray) -> np.ndarray:
+    """Host (NumPy) version of `srgb_to_linear`, for file I/O."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= _SRGB_ENCODED_KNEE, x / 12.92, ((np.maximum(x, _SRGB_ENCODED_KNEE) + 0.055) / 1.055) ** 2.4)
+
+
+class Sensor(eqx.Module):
+    """Exposure, clipping and optional sRGB encoding.
+
+    Attributes:
+        exposure: ``()`` scale from scene radiance to the sensor's linear ``[0, 1]`` range.
+        srgb: encode with the sRGB curve (static); otherwise values stay linear.
+    """
+
+    exposure: Float[Array, ""] = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.result_type(float)),
+                                           default=1.0)
+    srgb: bool = eqx.field(static=True, default=False)
+
+    def __call__(self, radiance: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+        with jax.named_scope("sensor"):
+            linear = clamp01(self.exposure * radiance)
+            return linear_to_srgb(linear) if self.srgb else linear
+
+    def linear(self, radiance: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+        """Exposed radiance before clipping and encoding (what saturation is judged on)."""
+        return self.exposure * radiance

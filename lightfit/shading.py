@@ -1,0 +1,113 @@
+"""Phong / Blinn-Phong shading of G-buffers, per pixel or per vertex, specialized to the scene's `Effects`.
+
+For every point and light::
+
+    I = ka * albedo * Ia + sum_k att_k * Ip_k * (kd * albedo * max(N.L, 0) + ks * max(R.V, 0)^n * [N.L > 0])
+
+where ``albedo`` is the mesh's vertex color or texture multiplier (1 without either), with ``R = 2 (N.L) N - L`` (Phong) or ``(N.H)^n, H = normalize(L + V)`` (Blinn-Phong), per RGB channel.
+``att`` is 1 for directional lights, ``1 / (c + l d + q d^2)`` for point lights and, for area lights, the
+midpoint-rule weight of each sample (``cell_area * max(cos_emit, 0) / d^2``; see `AreaLight`).
+
+Only the terms the `Effects` call for are traced; each sits in a named scope (`lightfit.effects.TERM_SCOPES`).
+All functions are pure, jit-able and differentiable in every light and material parameter, with finite
+gradients everywhere thanks to `lightfit.numerics`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from lightfit.effects import Effects
+from lightfit.numerics import dot, positive_part, safe_divide, safe_norm, safe_normalize, safe_pow
+from lightfit.raster import GBuffer, Surface
+from lightfit.scene import AreaLight, DirectionalLight, LightRig, Material, PointLight, area_light_axes
+
+
+def _reflected(normal, view_dir, to_light, kd, material: Material, effects: Effects):
+    """Diffuse plus (if called for) specular reflectance for unit ``to_light`` ``(..., 3)``: ``(..., 3)``."""
+    n_dot_l = dot(normal, to_light)
+    with jax.named_scope("diffuse"):
+        out = kd * positive_part(n_dot_l)[..., None]
+    if effects.specular:
+        with jax.named_scope("specular"):
+            if effects.specular_model == "phong":
+                reflected = 2.0 * n_dot_l[..., None] * normal - to_light
+                cosine = dot(reflected, view_dir)
+            else:
+                cosine = dot(normal, safe_normalize(to_light + view_dir))
+            lobe = jnp.where(n_dot_l > 0, safe_pow(cosine, material.shininess), 0.0)
+            out = out + material.ks * lobe[..., None]
+    return out
+
+
+def _directional(light: DirectionalLight, surface: Surface, kd, material, effects):
+    to_light = jnp.broadcast_to(safe_normalize(light.direction), surface.position.shape)
+    return light.intensity * _reflected(surface.normal, surface.view_dir, to_light, kd, material, effects)
+
+
+def _point(light: PointLight, surface: Surface, kd, material, effects):
+    offset = light.position - surface.position
+    with jax.named_scope("attenuation"):
+        distance = safe_norm(offset)
+        c, l, q = light.attenuation[0], light.attenuation[1], light.attenuation[2]
+        falloff = safe_divide(1.0, c + l * distance + q * distance * distance)
+    reflected = _reflected(surface.normal, surface.view_dir, safe_normalize(offset), kd, material, effects)
+    return light.intensity * falloff[..., None] * reflected
+
+
+def area_light_samples(light: AreaLight) -> tuple[Float[Array, "S 3"], Float[Array, ""]]:
+    """The stratified grid of sample points ``(S, 3)``, ``S = samples_per_side**2``, and one cell's area."""
+    u_axis, v_axis = area_light_axes(light.normal)
+    n = light.samples_per_side
+    offsets = (jnp.arange(n, dtype=light.center.dtype) + 0.5) / n - 0.5
+    su, sv = jnp.meshgrid(offsets * light.size[0], offsets * light.size[1], indexing="ij")
+    points = light.center + su.reshape(-1, 1) * u_axis + sv.reshape(-1, 1) * v_axis
+    return points, light.size[0] * light.size[1] / (n * n)
+
+
+def _area(light: AreaLight, surface: Surface, kd, material, effects):
+    points, cell_area = area_light_samples(light)
+    emitter_normal = safe_normalize(light.normal)
+    offset = points - surface.position[..., None, :]  # (..., S, 3)
+    to_light = safe_normalize(offset)
+    with jax.named_scope("attenuation"):
+        squared_distance = jnp.sum(offset * offset, axis=-1)
+        cos_emit = positive_part(-dot(to_light, emitter_normal))
+        weight = cell_area * safe_divide(cos_emit, squared_distance)  # (..., S)
+    expand = (lambda x: x[..., None, :])
+    reflected = _reflected(expand(surface.normal), expand(surface.view_dir), to_light, expand(kd), material,
+                           effects)
+    return light.intensity * jnp.sum(weight[..., None] * reflected, axis=-2)
+
+
+_LIGHT_TERMS = {"directional": _directional, "point": _point, "area": _area}
+
+
+def shade_surface(surface: Surface, rig: LightRig, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+    """Outgoing linear radiance ``(..., 3)`` toward the camera at each point of ``surface``."""
+    effects.check_rig(rig)
+    kd = material.kd * surface.albedo
+    radiance = jnp.zeros_like(surface.position)
+    if effects.ambient:
+        with jax.named_scope("ambient"):
+            radiance = radiance + material.ka * rig.ambient.intensity * surface.albedo
+    for light in rig.lights:
+        with jax.named_scope(light.kind):
+            radiance = radiance + _LIGHT_TERMS[light.kind](light, surface, kd, material, effects)
+    return radiance
+
+
+def shade(gbuffer: GBuffer, rig: LightRig, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+    """Shade a G-buffer (image ``(H, W)`` or compacted ``(P,)``): linear radiance ``(..., 3)``, 0 on background.
+
+    ``effects.shading == "pixel"`` lights every pixel's own point and normal (Phong shading);
+    ``"vertex"`` lights the mesh vertices and interpolates their colors with the barycentrics (Gouraud).
+    """
+    if effects.shading == "pixel":
+        radiance = shade_surface(gbuffer.surface, rig, material, effects)
+    else:
+        vertex_radiance = shade_surface(gbuffer.vertex_surface, rig, material, effects)
+        radiance = jnp.einsum("...k,...kc->...c", gbuffer.barycentrics, vertex_radiance[gbuffer.vertex_ids])
+    return jnp.where(gbuffer.mask[..., None], radiance, 0.0)
