@@ -22,14 +22,14 @@ from lightfit.scene import (
     area_light_axes,
     intrinsics,
 )
-from lightfit.sensor import Sensor, linear_to_srgb, srgb_to_linear
+from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
 from lightfit.shading import area_light_samples, shade, shade_surface
 
 __version__ = "0.1.0"
 
 __all__ = [
     "AmbientLight", "AreaLight", "Camera", "DirectionalLight", "Effects", "GBuffer", "InvalidSceneError",
-    "LightRig", "Material", "Mesh", "PointLight", "Scene", "Sensor", "Surface", "area_light_axes",
+    "LightRig", "Material", "Mesh", "NoiseModel", "PointLight", "Scene", "Sensor", "Surface", "area_light_axes",
     "area_light_samples", "concatenate_gbuffers", "intrinsics", "linear_to_srgb", "rasterize", "render",
     "render_gbuffer", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",

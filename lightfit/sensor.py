@@ -7,6 +7,8 @@ fit excludes pixels that clipped.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -65,3 +67,51 @@ class Sensor(eqx.Module):
     def linear(self, radiance: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """Exposed radiance before clipping and encoding (what saturation is judged on)."""
         return self.exposure * radiance
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseModel:
+    """Camera noise, in units of the sensor's linear ``[0, 1]`` range (after exposure), applied in this order:
+    Poisson shot noise, Gaussian read noise, clipping, encoding (sRGB or linear), quantization to ``bit_depth``.
+
+    Attributes:
+        gain: shot-noise gain; a linear value ``x`` is ``Poisson(x / gain) * gain`` (``1 / gain`` electrons at
+            full scale), so its variance is ``gain * x``. 0 disables shot noise.
+        read_sigma: standard deviation of the Gaussian read noise. 0 disables it.
+        bit_depth: 8 or 16 for integer files; 32 means float files (no quantization).
+        srgb: quantization happens on sRGB-encoded values (else on linear values).
+    """
+
+    gain: float = 0.0
+    read_sigma: float = 0.0
+    bit_depth: int = 8
+    srgb: bool = True
+
+    def __post_init__(self):
+        if self.gain < 0 or self.read_sigma < 0:
+            raise ValueError(f"noise: gain and read_sigma must be >= 0, got {self.gain}, {self.read_sigma}")
+        if self.bit_depth not in (8, 16, 32):
+            raise ValueError(f"noise: bit_depth must be 8, 16 or 32, got {self.bit_depth}")
+
+    @property
+    def quantization_step(self) -> float:
+        """One code step in encoded units (0 for float files)."""
+        return 0.0 if self.bit_depth == 32 else 1.0 / (2 ** self.bit_depth - 1)
+
+    def linear_variance(self, linear: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+        """Variance of a recorded pixel, expressed in linear units, given its noiseless linear value.
+
+        Shot and read noise add in the linear domain; uniform quantization noise (``step^2 / 12``) happens on
+        the encoded value and maps back through the slope of the sRGB decoding curve.
+        """
+        linear = jnp.clip(jnp.asarray(linear), 0.0, 1.0)
+        variance = self.gain * linear + self.read_sigma ** 2
+        step = self.quantization_step
+        if step:
+            if self.srgb:
+                encoded = linear_to_srgb(linear)
+                slope = jax.vmap(jax.grad(lambda e: srgb_to_linear(e)))(encoded.reshape(-1)).reshape(encoded.shape)
+            else:
+                slope = jnp.ones_like(linear)
+            variance = variance + (step ** 2 / 12.0) * slope ** 2
+        return variance
