@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-import jax
+import equinox as eqx
 import jax.extend.core
 import numpy as np
 
@@ -90,8 +90,12 @@ class Effects:
 
 
 def traced_terms(fn, *args, **kwargs) -> set[str]:
-    """The shading terms (`TERM_SCOPES`) whose named scopes occur in the jaxpr of ``fn(*args, **kwargs)``."""
-    closed = jax.make_jaxpr(fn)(*args, **kwargs)
+    """The shading terms (`TERM_SCOPES`) whose named scopes occur in the jaxpr of ``fn(*args, **kwargs)``.
+
+    Arrays in the arguments are traced; everything else (an `Effects`, ints, strings) is static, so
+    ``traced_terms(shade, gbuffer, rig, material, effects)`` works as written.
+    """
+    closed, _, _ = eqx.filter_make_jaxpr(fn)(*args, **kwargs)
     found: set[str] = set()
 
     def visit(jaxpr):
@@ -106,8 +110,9 @@ def traced_terms(fn, *args, **kwargs) -> set[str]:
 
 
 def traced_primitives(fn, *args, **kwargs) -> set[str]:
-    """Names of all primitives in the jaxpr of ``fn(*args, **kwargs)``, sub-jaxprs included."""
-    closed = jax.make_jaxpr(fn)(*args, **kwargs)
+    """Names of all primitives in the jaxpr of ``fn(*args, **kwargs)``, sub-jaxprs included (non-array
+    arguments are static, as in `traced_terms`)."""
+    closed, _, _ = eqx.filter_make_jaxpr(fn)(*args, **kwargs)
     found: set[str] = set()
 
     def visit(jaxpr):
