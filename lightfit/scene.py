@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from lightfit.numerics import safe_normalize
+
 
 def _float_array(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=jnp.result_type(float))
@@ -371,12 +373,11 @@ LIGHT_KINDS: dict[str, type] = {"directional": DirectionalLight, "point": PointL
 
 def area_light_axes(normal: Float[ArrayLike, "3"]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """The rectangle's in-plane unit axes ``(u, v)`` for an area light with this ``normal``: ``u`` is
-    horizontal (perpendicular to world ``y``) unless the normal is nearly vertical, then perpendicular to ``x``."""
-    n = jnp.asarray(normal)
-    n = n / jnp.linalg.norm(n)
+    horizontal (perpendicular to world ``y``) unless the normal is nearly vertical, then perpendicular to ``x``.
+    A zero ``normal`` gives zero axes (finite values and gradients, like `safe_normalize`)."""
+    n = safe_normalize(jnp.asarray(normal))
     helper = jnp.where(jnp.abs(n[1]) > 0.9, jnp.array([1.0, 0.0, 0.0], n.dtype), jnp.array([0.0, 1.0, 0.0], n.dtype))
-    u = jnp.cross(helper, n)
-    u = u / jnp.linalg.norm(u)
+    u = safe_normalize(jnp.cross(helper, n))
     return u, jnp.cross(n, u)
 
 
