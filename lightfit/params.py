@@ -1,0 +1,214 @@
+"""Free parameters: a flat O(1)-scaled vector ``theta`` <-> (`LightRig`, `Material`).
+
+The parameterization is anchored at a rig and material (``theta = 0`` reproduces them exactly):
+
+* directional light direction: ``normalize(d0 + a e1 + b e2)`` with ``(e1, e2)`` an orthonormal basis of the
+  tangent plane at ``d0`` -- two degrees of freedom, no pole singularity, ``(a, b)`` in radians near 0;
+* point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene radius);
+* intensities (per light and ambient, per RGB channel): ``I0 * exp(theta)``, so they stay positive and
+  ``theta`` is a relative change;
+* shininess: ``n = 1 + (n0 - 1) * exp(theta)``, so ``n >= 1``;
+* optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``.
+
+Gauge: with the albedo scale free, only albedo x intensity is identifiable, so the intensity of light 0 is held
+at its anchor value (`FreeParameters.held_intensity` says so and the report repeats it).
+
+Re-anchoring at a solution (`Parameterization.anchored`) makes ``theta`` local coordinates there; the
+covariance of ``theta`` at 0 is then in radians (directions), relative units (intensities, n - 1) and scene
+radii (positions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from lightfit.numerics import safe_normalize
+from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, InvalidSceneError, LightRig, Material, PointLight
+
+# Intensities are anchored no lower than this fraction of the brightest one, so log-parameters stay finite.
+_INTENSITY_FLOOR = 1e-4
+# Shininess anchors keep n0 - 1 at least this large, for the same reason.
+_SHININESS_EXCESS_FLOOR = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeParameters:
+    """What a fit frees (static). The light kinds and their order come from the rig.
+
+    Attributes:
+        kinds: light kinds in order, e.g. ``("directional", "point")``.
+        ambient: fit the ambient RGB intensity.
+        shininess: fit the Phong exponent ``n``.
+        ks: fit a scale of the specular reflectance ``ks``.
+        albedo_scale: fit a scale of the diffuse albedo ``kd`` (then light 0's intensity is held: the gauge).
+    """
+
+    kinds: tuple[str, ...]
+    ambient: bool = True
+    shininess: bool = True
+    ks: bool = False
+    albedo_scale: bool = False
+
+    def __post_init__(self):
+        if self.albedo_scale and not self.kinds:
+            raise InvalidSceneError("fit: albedo_scale needs at least one light to fix the gauge")
+
+    @property
+    def held_intensity(self) -> int | None:
+        """Index of the light whose intensity is held fixed for the albedo gauge, or ``None``."""
+        return 0 if self.albedo_scale else None
+
+    def layout(self) -> tuple[tuple[str, int], ...]:
+        """``(name, size)`` of each block of ``theta``, in order."""
+        blocks: list[tuple[str, int]] = []
+        for index, kind in enumerate(self.kinds):
+            prefix = f"lights[{index}]"
+            blocks.append((f"{prefix}.direction" if kind == "directional" else f"{prefix}.position",
+                           2 if kind == "directional" else 3))
+            if self.held_intensity != index:
+                blocks.append((f"{prefix}.intensity", 3))
+        if self.ambient:
+            blocks.append(("ambient.intensity", 3))
+        if self.shininess:
+            blocks.append(("material.shininess", 1))
+        if self.ks:
+            blocks.append(("material.ks_scale", 1))
+        if self.albedo_scale:
+            blocks.append(("material.albedo_scale", 1))
+        return tuple(blocks)
+
+    @property
+    def size(self) -> int:
+        return sum(size for _, size in self.layout())
+
+    def names(self) -> tuple[str, ...]:
+        """One name per entry of ``theta``: e.g. ``lights[0].direction.u``, ``ambient.intensity.g``."""
+        component = {2: ("u", "v"), 3: ("r", "g", "b"), 1: ("",)}
+        names = []
+        for block, size in self.layout():
+            labels = ("x", "y", "z") if block.endswith("position") else component[size]
+            names.extend(f"{block}.{label}" if label else block for label in labels)
+        return tuple(names)
+
+
+def tangent_basis(direction: Float[Array, "3"]) -> Float[Array, "2 3"]:
+    """An orthonormal basis ``(e1, e2)`` of the plane perpendicular to unit ``direction``."""
+    d = safe_normalize(direction)
+    helper = jnp.where(jnp.abs(d[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], d.dtype), jnp.array([0.0, 1.0, 0.0], d.dtype))
+    e1 = safe_normalize(helper - jnp.dot(helper, d) * d)
+    return jnp.stack([e1, jnp.cross(d, e1)])
+
+
+class Parameterization(eqx.Module):
+    """Maps ``theta`` (shape ``(free.size,)``) to a rig and material, anchored so ``theta = 0`` is the anchor.
+
+    Build with `Parameterization.anchored`. All fields but ``free`` are arrays, so a batch of anchors can be
+    vmapped (multi-start).
+    """
+
+    anchor_rig: LightRig
+    anchor_material: Material
+    bases: tuple[Float[Array, "2 3"] | None, ...]
+    length_scale: Float[Array, ""]
+    free: FreeParameters = eqx.field(static=True)
+
+    @classmethod
+    def anchored(cls, rig: LightRig, material: Material, free: FreeParameters,
+                 length_scale: float | Array) -> Parameterization:
+        """Anchor at ``rig``/``material``: normalizes directions and floors intensities and ``n - 1`` so that
+        every log-parameter is finite."""
+        if rig.kinds != free.kinds:
+            raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, the free parameters expect {free.kinds}")
+        peak = jnp.maximum(max([jnp.max(light.intensity) for light in rig.lights] + [jnp.max(rig.ambient.intensity)]),
+                           1e-12)
+        floor = _INTENSITY_FLOOR * peak
+
+        def floored(intensity):
+            return jnp.maximum(intensity, floor)
+
+        lights = []
+        for light in rig.lights:
+            light = eqx.tree_at(lambda li: li.intensity, light, floored(light.intensity))
+            if isinstance(light, DirectionalLight):
+                light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction))
+            lights.append(light)
+        ambient = AmbientLight(floored(rig.ambient.intensity)) if free.ambient else rig.ambient
+        material = material
+        if free.shininess:
+            material = eqx.tree_at(lambda m: m.shininess, material,
+                                   jnp.maximum(material.shininess, 1.0 + _SHININESS_EXCESS_FLOOR))
+        bases = tuple(tangent_basis(light.direction) if isinstance(light, DirectionalLight) else None
+                      for light in lights)
+        return cls(LightRig(lights, ambient), material, bases, jnp.asarray(length_scale, material.kd.dtype), free)
+
+    def unpack(self, theta: Float[Array, " p"]) -> tuple[LightRig, Material]:
+        """The rig and material at ``theta``."""
+        offset = 0
+
+        def take(size):
+            nonlocal offset
+            block = theta[offset:offset + size]
+            offset += size
+            return block
+
+        lights = []
+        for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases)):
+            if isinstance(light, DirectionalLight):
+                light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction + take(2) @ basis))
+            elif isinstance(light, PointLight):
+                light = eqx.tree_at(lambda li: li.position, light, light.position + self.length_scale * take(3))
+            elif isinstance(light, AreaLight):
+                light = eqx.tree_at(lambda li: li.center, light, light.center + self.length_scale * take(3))
+            if self.free.held_intensity != index:
+                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity * jnp.exp(take(3)))
+            lights.append(light)
+        ambient = self.anchor_rig.ambient
+        if self.free.ambient:
+            ambient = AmbientLight(ambient.intensity * jnp.exp(take(3)))
+        material = self.anchor_material
+        if self.free.shininess:
+            n0 = material.shininess
+            material = eqx.tree_at(lambda m: m.shininess, material, 1.0 + (n0 - 1.0) * jnp.exp(take(1)[0]))
+        if self.free.ks:
+            material = eqx.tree_at(lambda m: m.ks, material, material.ks * jnp.exp(take(1)[0]))
+        if self.free.albedo_scale:
+            material = eqx.tree_at(lambda m: m.kd, material, material.kd * jnp.exp(take(1)[0]))
+        return LightRig(lights, ambient), material
+
+    def zeros(self) -> Float[Array, " p"]:
+        return jnp.zeros(self.free.size, self.anchor_material.kd.dtype)
+
+
+def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per ``theta`` entry, for a parameterization anchored at ``rig``/``material``: the natural value (tilts
+    0, since the direction is reported as a vector; intensities linear RGB; positions world units; ``n``;
+    scales 1) and the factor from local units to natural units (degrees per radian for tilts, the value for
+    log-parameters, ``length_scale`` for positions, ``n - 1`` for shininess)."""
+    values: list[float] = []
+    scale: list[float] = []
+
+    def add(value, factor):
+        values.extend(np.atleast_1d(np.asarray(value, np.float64)).tolist())
+        scale.extend(np.atleast_1d(np.asarray(factor, np.float64)).tolist())
+
+    for index, light in enumerate(rig.lights):
+        if isinstance(light, DirectionalLight):
+            add([0.0, 0.0], [np.degrees(1.0)] * 2)
+        else:
+            add(light.position if isinstance(light, PointLight) else light.center, [float(length_scale)] * 3)
+        if free.held_intensity != index:
+            add(light.intensity, light.intensity)
+    if free.ambient:
+        add(rig.ambient.intensity, rig.ambient.intensity)
+    if free.shininess:
+        add(material.shininess, float(material.shininess) - 1.0)
+    for enabled in (free.ks, free.albedo_scale):
+        if enabled:
+            add(1.0, 1.0)
+    return np.asarray(values), np.asarray(scale)

@@ -1,0 +1,219 @@
+"""Uncertainty: covariance from the whitened Jacobian, the Cramér–Rao bound, and identifiability in words.
+
+At the solution the parameterization is re-anchored (``theta = 0`` there), so the covariance of ``theta`` is
+in local units: radians for direction tilts, relative units for log-intensities and ``n - 1``, scene radii for
+positions. `lightfit.params.natural_units` turns their square roots into natural standard errors.
+
+With residuals whitened by the noise model, ``J^T J`` is the Fisher information and its (pseudo-)inverse the
+covariance; evaluated at the true parameters it is the Cramér–Rao bound. Without a noise model the residuals
+weigh 1 and the covariance is scaled by the reduced chi-square.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lightfit.init import lit_fraction, unit_direction_toward
+from lightfit.params import FreeParameters, Parameterization, natural_units
+from lightfit.problem import Problem, model_values, residuals
+from lightfit.result import FitResult, status_text
+from lightfit.scene import DirectionalLight, LightRig, Material
+from lightfit.sensor import NoiseModel
+
+# Singular values of the whitened Jacobian below this fraction of the largest span the null space.
+RCOND = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-9}
+# A parameter whose squared loading on the null space exceeds this is reported as not constrained.
+NULL_LOADING = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class Covariance:
+    """Covariance of local parameters from a Jacobian.
+
+    Attributes:
+        matrix: ``(p, p)`` covariance (pseudo-inverse on the identifiable subspace).
+        singular_values: of the whitened Jacobian, descending.
+        rank: numerical rank.
+        unconstrained: ``(p,)`` bool, parameters that load mainly on the null space.
+    """
+
+    matrix: np.ndarray
+    singular_values: np.ndarray
+    rank: int
+    unconstrained: np.ndarray
+
+    @property
+    def std(self) -> np.ndarray:
+        """Standard errors (from the pseudo-inverse; meaningless where ``unconstrained``)."""
+        return np.sqrt(np.clip(np.diag(self.matrix), 0.0, None))
+
+    @property
+    def correlation(self) -> np.ndarray:
+        std = np.sqrt(np.clip(np.diag(self.matrix), 0.0, None))
+        outer = np.outer(std, std)
+        corr = np.divide(self.matrix, outer, out=np.zeros_like(self.matrix), where=outer > 0)
+        np.fill_diagonal(corr, 1.0)
+        return np.clip(corr, -1.0, 1.0)
+
+
+def covariance_from_jacobian(jacobian: np.ndarray, *, scale: float = 1.0, rcond: float | None = None) -> Covariance:
+    """``scale * (J^T J)^+`` from the whitened Jacobian ``(N, p)`` via an SVD in float64."""
+    jacobian = np.asarray(jacobian)
+    if rcond is None:
+        rcond = RCOND.get(jacobian.dtype, 1e-9)
+    jacobian = jacobian.astype(np.float64)
+    if not np.all(np.isfinite(jacobian)):
+        p = jacobian.shape[1]
+        return Covariance(np.zeros((p, p)), np.zeros(p), 0, np.ones(p, bool))
+    _, s, vt = np.linalg.svd(jacobian, full_matrices=False)
+    keep = s > rcond * (s[0] if len(s) and s[0] > 0 else 1.0)
+    v_keep, v_null = vt[keep].T, vt[~keep].T
+    matrix = scale * (v_keep / s[keep] ** 2) @ v_keep.T
+    loading = np.sum(v_null ** 2, axis=1) if v_null.size else np.zeros(jacobian.shape[1])
+    return Covariance(matrix, s, int(keep.sum()), loading > NULL_LOADING)
+
+
+# Thresholds for the plain-words flags.
+_UNLIT_FRACTION = 0.005  # a light that lights fewer of the visible pixels than this is "behind the object"
+_COINCIDENT_DEG = 3.0  # lights closer than this (seen from the object) "nearly coincide"
+_LOOSE_SHININESS = 0.5  # relative standard error of n above which the highlight does not constrain it
+_HIGH_CORRELATION = 0.99
+_BAD_REDUCED_CHI2 = 2.0
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _residuals_and_jacobian(problem: Problem, param: Parameterization, robust, robust_scale):
+    args = (problem, param, robust, robust_scale)
+    theta = param.zeros()
+    return residuals(theta, args), jax.jacfwd(residuals)(theta, args)
+
+
+def _local_jacobian(problem: Problem, param: Parameterization, robust, robust_scale) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened residuals ``(N,)`` and their Jacobian ``(N, p)`` at the anchor, forward mode (p is small)."""
+    r, jac = _residuals_and_jacobian(problem, param, robust, robust_scale)
+    return np.asarray(r), np.asarray(jac)
+
+
+def _direction_std(names, std, free: FreeParameters) -> tuple[float | None, ...]:
+    out = []
+    for index, kind in enumerate(free.kinds):
+        if kind != "directional":
+            out.append(None)
+            continue
+        u = names.index(f"lights[{index}].direction.u")
+        out.append(float(np.hypot(std[u], std[u + 1])))
+    return tuple(out)
+
+
+def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values, std, constrained,
+           correlation, reduced_chi2) -> tuple[str, ...]:
+    flags = []
+    explained = set()
+    center = jnp.mean(problem.gbuffer.vertex_surface.position, axis=0)
+    for index, light in enumerate(rig.lights):
+        if lit_fraction(problem, light) < _UNLIT_FRACTION:
+            flags.append(f"lights[{index}] ({light.kind}) lights none of the visible pixels (it is behind the "
+                         "object): its direction and intensity are not constrained")
+            explained.update(name for name in names if name.startswith(f"lights[{index}]."))
+    directions = [np.asarray(unit_direction_toward(light, center)) for light in rig.lights]
+    for i in range(len(directions)):
+        for j in range(i + 1, len(directions)):
+            angle = np.degrees(np.arccos(np.clip(directions[i] @ directions[j], -1.0, 1.0)))
+            if angle < _COINCIDENT_DEG:
+                flags.append(f"lights[{i}] and lights[{j}] nearly coincide ({angle:.2f} deg apart): only their "
+                             "combined intensity is constrained, not the split")
+                explained.update(name for name in names if name.startswith((f"lights[{i}].", f"lights[{j}].")))
+    if free.shininess:
+        k = names.index("material.shininess")
+        relative = std[k] / max(values[k], 1e-12)
+        if not constrained[k] or relative > _LOOSE_SHININESS:
+            flags.append(f"no highlight visible: shininess not constrained (n = {values[k]:.3g}, relative "
+                         f"standard error {relative:.2g})")
+            explained.add("material.shininess")
+    loose = [name for name, ok in zip(names, constrained) if not ok and name not in explained]
+    if loose:
+        flags.append("not constrained by the data: " + ", ".join(loose))
+    p = len(names)
+    for i in range(p):
+        for j in range(i + 1, p):
+            if constrained[i] and constrained[j] and abs(correlation[i, j]) > _HIGH_CORRELATION \
+                    and names[i] not in explained and names[j] not in explained:
+                flags.append(f"{names[i]} and {names[j]} are almost fully correlated (rho = {correlation[i, j]:+.3f}):"
+                             " only a combination of them is constrained")
+    if problem.noise_known and reduced_chi2 > _BAD_REDUCED_CHI2:
+        flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
+                     "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
+    return tuple(flags)
+
+
+def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, *, options,
+           status_index: int, steps: int, starts: int, start_time: float,
+           history: np.ndarray | None = None) -> FitResult:
+    """Covariance, standard errors and flags at a solution; assembles the `FitResult`."""
+    length_scale = float(problem.length_scale)
+    param = Parameterization.anchored(rig, material, free, problem.length_scale)
+    rig, material = param.unpack(param.zeros())  # the anchored (floored, normalized) solution itself
+    r, jac = _local_jacobian(problem, param, options.robust, options.robust_scale)
+    names = free.names()
+    ndata, nvarys = r.size, len(names)
+    nfree = max(ndata - nvarys, 1)
+    chi2 = float(np.sum(np.asarray(r, np.float64) ** 2))
+    reduced = chi2 / nfree
+    finite = bool(np.isfinite(chi2) and np.all(np.isfinite(jac)))
+    covariance = covariance_from_jacobian(jac, scale=1.0 if problem.noise_known else reduced)
+    values, factor = natural_units(rig, material, free, length_scale)
+    std = covariance.std * np.abs(factor)
+    constrained = ~covariance.unconstrained
+    correlation = covariance.correlation
+    status, success = status_text(status_index)
+    if not finite or not np.all(np.isfinite(values)):
+        status, success = "non-finite values met", False
+        values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
+        chi2 = reduced = float("nan")
+    flags = _flags(problem, free, rig, names, values, std, constrained, correlation, reduced)
+    return FitResult(
+        rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,
+        covariance=covariance.matrix, correlation=correlation, direction_std_deg=_direction_std(names, std, free),
+        cost=0.5 * chi2, chi2=chi2, reduced_chi2=reduced, ndata=int(ndata), nfree=int(nfree), status=status,
+        success=success, steps=int(steps), starts=int(starts), flags=flags, held=(),
+        time_s=time.perf_counter() - start_time, solver=options.solver, linear_solver=options.linear_solver,
+        precision=str(np.dtype(problem.observed.dtype)), noise_known=problem.noise_known, history=history)
+
+
+@dataclasses.dataclass(frozen=True)
+class CramerRaoBound:
+    """The Cramér–Rao lower bound on the standard error of each fitted entry, at given true parameters.
+
+    Attributes:
+        names: as in `FitResult.names`.
+        std: natural-unit bound per entry (degrees for tilts, world units, linear intensities, n).
+        covariance: local-unit bound (see the module docstring).
+        direction_std_deg: per light, RMS angular bound of a directional light's direction, else ``None``.
+    """
+
+    names: tuple[str, ...]
+    std: np.ndarray
+    covariance: np.ndarray
+    direction_std_deg: tuple[float | None, ...]
+
+
+def cramer_rao_bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
+                     noise: NoiseModel | None = None) -> CramerRaoBound:
+    """The bound for the true ``rig``/``material``: inverse Fisher information ``(J^T J)^-1`` with residuals
+    whitened by ``noise`` evaluated at the true model (or by the problem's weights when ``noise`` is None)."""
+    param = Parameterization.anchored(rig, material, free, problem.length_scale)
+    rig, material = param.unpack(param.zeros())
+    if noise is not None:
+        problem = problem.with_weights(1.0 / jnp.sqrt(noise.linear_variance(model_values(problem, rig, material))))
+    _, jac = _local_jacobian(problem, param, None, 0.0)
+    covariance = covariance_from_jacobian(jac)
+    _, factor = natural_units(rig, material, free, float(problem.length_scale))
+    std = covariance.std * np.abs(factor)
+    names = free.names()
+    return CramerRaoBound(names, std, covariance.matrix, _direction_std(names, std, free))
