@@ -5,9 +5,14 @@ The public surface is re-exported here; modules are free to change behind it.
 """
 
 from lightfit.effects import Effects, traced_primitives, traced_terms
+from lightfit.fit import FitOptions, fit, fit_observations, fit_problem
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
+from lightfit.params import FreeParameters, Parameterization
+from lightfit.problem import Observation, Problem, build_problem
 from lightfit.raster import GBuffer, Surface, concatenate_gbuffers, rasterize
 from lightfit.render import render, render_gbuffer
+from lightfit.report import fit_report, result_to_json
+from lightfit.result import FitResult
 from lightfit.scene import (
     AmbientLight,
     AreaLight,
@@ -24,13 +29,16 @@ from lightfit.scene import (
 )
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
 from lightfit.shading import area_light_samples, shade, shade_surface
+from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "AmbientLight", "AreaLight", "Camera", "DirectionalLight", "Effects", "GBuffer", "InvalidSceneError",
-    "LightRig", "Material", "Mesh", "NoiseModel", "PointLight", "Scene", "Sensor", "Surface", "area_light_axes",
-    "area_light_samples", "concatenate_gbuffers", "intrinsics", "linear_to_srgb", "rasterize", "render",
-    "render_gbuffer", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
+    "AmbientLight", "AreaLight", "Camera", "CramerRaoBound", "DirectionalLight", "Effects", "FitOptions",
+    "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material", "Mesh", "NoiseModel",
+    "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor", "Surface", "area_light_axes",
+    "area_light_samples", "build_problem", "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_observations",
+    "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "rasterize", "render", "render_gbuffer",
+    "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",
 ]

@@ -51,8 +51,11 @@ class FitOptions:
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
         linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg.
-        rtol, atol: optimistix's Cauchy termination tolerances; ``None`` picks 1e-5/1e-6 in float32 and
-            1e-8/1e-10 in float64 (tolerances far below the precision never trigger).
+        rtol, atol: optimistix's Cauchy termination tolerances, applied with an RMS norm to the step in
+            Jacobi-scaled parameters (one unit is about one standard error) and to the change of the whitened
+            residuals; ``None`` picks 1e-5/1e-3 in float32 and 1e-8/1e-6 in float64. Steps of 1e-3 standard
+            errors are statistically nothing, while tighter settings in float32 never trigger (rounding noise
+            in a converged step is ~1e-4) and the solver would run to ``max_steps``.
         max_steps: solver step cap.
         n_starts: how many of the best closed-form candidates the nonlinear solver starts from (vmapped).
         n_candidates: closed-form candidate geometries scored.
@@ -93,36 +96,63 @@ class FitOptions:
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64
         rtol = self.rtol if self.rtol is not None else (1e-8 if double else 1e-5)
-        atol = self.atol if self.atol is not None else (1e-10 if double else 1e-6)
+        atol = self.atol if self.atol is not None else (1e-6 if double else 1e-3)
         return rtol, atol
 
     def make_solver(self, dtype):
         rtol, atol = self.tolerances(dtype)
+        norm = optx.rms_norm
         if self.solver == "bfgs":
-            return optx.BFGS(rtol=rtol, atol=atol)
+            return optx.BFGS(rtol=rtol, atol=atol, norm=norm)
         linear = LINEAR_SOLVERS[self.linear_solver]()
         if self.solver == "lm":
-            return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=linear)
+            return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
         if self.solver == "gn":
-            return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=linear)
-        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=linear)
+            return optx.GaussNewton(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
+        return optx.Dogleg(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
+
+
+# The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
+# optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
+# first steps are Gauss-Newton-like instead of a slow crawl. It changes neither the minimizer nor the
+# tolerances' meaning (the cost criterion is relative).
+_DAMPING_HEADROOM = 100.0
+
+
+def _solver_residuals(options: FitOptions):
+    if options.solver == "bfgs":  # a line search on the cost: keep it O(ndata), not 1e4 times that
+        return residuals
+    return lambda theta, args: _DAMPING_HEADROOM * residuals(theta, args)
 
 
 def _solve_one(problem: Problem, param: Parameterization, options: FitOptions):
     args = (problem, param, options.robust, options.robust_scale)
     solver = options.make_solver(problem.observed.dtype)
-    solution = optx.least_squares(residuals, solver, param.zeros(), args=args, max_steps=options.max_steps,
-                                  throw=False)
+    solution = optx.least_squares(_solver_residuals(options), solver, param.zeros(), args=args,
+                                  max_steps=options.max_steps, throw=False)
     theta = solution.value
     cost = 0.5 * jnp.sum(residuals(theta, args) ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     return theta, cost, status_index(solution.result), solution.stats["num_steps"]
 
 
+def jacobi_scaled(problem: Problem, param: Parameterization, options: FitOptions) -> Parameterization:
+    """``param`` with ``theta`` scaled by the whitened Jacobian's column norms at the anchor (floored at
+    1e-6 of the largest, for columns the data do not see)."""
+    args = (problem, param, options.robust, options.robust_scale)
+    jac = jax.jacfwd(residuals)(param.zeros(), args)
+    norms = jnp.sqrt(jnp.sum(jac * jac, axis=0))
+    norms = jnp.where(jnp.isfinite(norms), norms, 1.0)
+    return param.with_column_scale(jnp.maximum(norms, 1e-6 * jnp.max(norms)) + jnp.finfo(norms.dtype).tiny)
+
+
 @functools.partial(jax.jit, static_argnames=("options",))
 def solve_batch(problem: Problem, params: Parameterization, options: FitOptions):
-    """Solve from a batch of anchors (leading axis of ``params``): ``theta, cost, status, steps`` per start."""
-    return jax.vmap(_solve_one, in_axes=(None, 0, None))(problem, params, options)
+    """Solve from a batch of anchors (leading axis of ``params``), each Jacobi-scaled at its anchor:
+    ``theta`` (in the scaled coordinates of the returned ``params``), cost, status index and steps per start."""
+    params = jax.vmap(jacobi_scaled, in_axes=(None, 0, None))(problem, params, options)
+    theta, cost, status, steps = jax.vmap(_solve_one, in_axes=(None, 0, None))(problem, params, options)
+    return params, theta, cost, status, steps
 
 
 def _history(problem: Problem, param: Parameterization, options: FitOptions) -> np.ndarray:
@@ -130,8 +160,10 @@ def _history(problem: Problem, param: Parameterization, options: FitOptions) -> 
     args = (problem, param, options.robust, options.robust_scale)
     solver = options.make_solver(problem.observed.dtype)
 
+    solver_residuals = _solver_residuals(options)
+
     def fn(y, a):
-        return residuals(y, a), None
+        return solver_residuals(y, a), None
 
     y = param.zeros()
     f_struct = jax.ShapeDtypeStruct((problem.num_data,), problem.observed.dtype)
@@ -185,7 +217,7 @@ def fit_problem(problem: Problem, free: FreeParameters, *, options: FitOptions =
     if not free.ambient and initial_rig is None:
         starts = [(LightRig(rig.lights, AmbientLight(0.0)), mat) for rig, mat in starts]
     params = _stack([Parameterization.anchored(rig, mat, free, length_scale) for rig, mat in starts])
-    theta, cost, status, steps = solve_batch(problem, params, options)
+    params, theta, cost, status, steps = solve_batch(problem, params, options)
     best = int(np.argmin(np.where(np.isfinite(np.asarray(cost)), np.asarray(cost), np.inf)))
     param = _index(params, best)
     rig, material = param.unpack(theta[best])
@@ -195,8 +227,8 @@ def fit_problem(problem: Problem, free: FreeParameters, *, options: FitOptions =
         model = model_values(problem, rig, material)
         problem = problem.with_weights(1.0 / jnp.sqrt(noise.linear_variance(model)))
         param = Parameterization.anchored(rig, material, free, length_scale)
-        theta_r, cost_r, status_r, steps_r = solve_batch(problem, _stack([param]), options)
-        rig, material = param.unpack(theta_r[0])
+        params_r, theta_r, _, status_r, steps_r = solve_batch(problem, _stack([param]), options)
+        rig, material = _index(params_r, 0).unpack(theta_r[0])
         status_index, n_steps = int(status_r[0]), n_steps + int(steps_r[0])
 
     history = None

@@ -177,14 +177,16 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     return LightRig(lights, ambient), cost
 
 
+_solve_intensities_batch = jax.jit(jax.vmap(solve_intensities, in_axes=(None, 0, 0, None)), static_argnums=3)
+
+
 def best_starts(problem: Problem, candidates: list[LightRig], materials: list[Material], fit_ambient: bool,
                 keep: int) -> list[tuple[LightRig, Material, float]]:
     """Score every (candidate rig, material) pair with closed-form intensities; the ``keep`` best, best first."""
     pairs = [(rig, material) for material in materials for rig in candidates]
     rigs = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[rig for rig, _ in pairs])
     mats = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[material for _, material in pairs])
-    solve = jax.jit(jax.vmap(solve_intensities, in_axes=(None, 0, 0, None)), static_argnums=3)
-    solved, costs = solve(problem, rigs, mats, fit_ambient)
+    solved, costs = _solve_intensities_batch(problem, rigs, mats, fit_ambient)
     costs = np.asarray(costs)
     costs = np.where(np.isfinite(costs), costs, np.inf)
     order = np.argsort(costs, kind="stable")[:keep]

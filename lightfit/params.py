@@ -115,6 +115,7 @@ class Parameterization(eqx.Module):
     anchor_material: Material
     bases: tuple[Float[Array, "2 3"] | None, ...]
     length_scale: Float[Array, ""]
+    column_scale: Float[Array, " p"]
     free: FreeParameters = eqx.field(static=True)
 
     @classmethod
@@ -144,10 +145,19 @@ class Parameterization(eqx.Module):
                                    jnp.maximum(material.shininess, 1.0 + _SHININESS_EXCESS_FLOOR))
         bases = tuple(tangent_basis(light.direction) if isinstance(light, DirectionalLight) else None
                       for light in lights)
-        return cls(LightRig(lights, ambient), material, bases, jnp.asarray(length_scale, material.kd.dtype), free)
+        dtype = material.kd.dtype
+        return cls(LightRig(lights, ambient), material, bases, jnp.asarray(length_scale, dtype),
+                   jnp.ones(free.size, dtype), free)
+
+    def with_column_scale(self, column_scale: Float[Array, " p"]) -> Parameterization:
+        """Rescale ``theta`` so that entry ``i`` is ``column_scale[i]`` times the local coordinate: with the
+        Jacobian's column norms this is Jacobi scaling (optimistix's LM does none of its own), and a unit
+        step in ``theta`` is then about one standard error."""
+        return eqx.tree_at(lambda p: p.column_scale, self, column_scale)
 
     def unpack(self, theta: Float[Array, " p"]) -> tuple[LightRig, Material]:
         """The rig and material at ``theta``."""
+        theta = theta / self.column_scale
         offset = 0
 
         def take(size):
