@@ -63,13 +63,13 @@ def make_quad(corners, **kwargs) -> lf.Mesh:
     return lf.Mesh.from_arrays(corners, np.array([[0, 1, 2], [0, 2, 3]]), **kwargs)
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def icosphere():
     """Factory: ``icosphere(subdivisions=4, radius=1.0, center=(0, 0, 0), vertex_colors=None) -> Mesh``."""
     return make_icosphere
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def quad():
     """Factory: ``quad(corners (4, 3), **Mesh.from_arrays kwargs) -> Mesh`` (two CCW triangles)."""
     return make_quad
@@ -78,7 +78,7 @@ def quad():
 # --------------------------------------------------------------------------------------------- cameras
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def look_at():
     """Factory: `lightfit.Camera.look_at` with small defaults (48 x 40 px, 40 degrees vertical field of view)."""
 
@@ -112,7 +112,7 @@ def assert_close(actual, expected, *, rtol: float, atol: float, where=None, what
         f"(|error| {error.flat[worst]:.3g}); max |error| {error.max():.3g}")
 
 
-@pytest.fixture(name="assert_close")
+@pytest.fixture(name="assert_close", scope="session")
 def assert_close_fixture():
     """The `assert_close` helper: ``assert_close(actual, expected, rtol=..., atol=..., where=mask)``."""
     return assert_close
@@ -124,7 +124,7 @@ def all_finite(tree) -> bool:
                if np.issubdtype(np.asarray(leaf).dtype, np.floating))
 
 
-@pytest.fixture(name="all_finite")
+@pytest.fixture(name="all_finite", scope="session")
 def all_finite_fixture():
     """The `all_finite` helper: ``all_finite(pytree) -> bool`` over its floating-point leaves."""
     return all_finite

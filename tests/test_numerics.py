@@ -1,0 +1,140 @@
+"""Safe numerics: values, and finite gradients at zero vectors, ``0**n`` and exponents up to ``1e4``."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import lightfit as lf
+from lightfit.numerics import clamp01, dot, positive_part, safe_divide
+
+# One jit per function: hypothesis calls these many times with the same shapes.
+norm = jax.jit(lf.safe_norm)
+normalize = jax.jit(lf.safe_normalize)
+power = jax.jit(lf.safe_pow)
+divide = jax.jit(safe_divide)
+grad_norm = jax.jit(jax.grad(lf.safe_norm))
+jac_normalize = jax.jit(jax.jacfwd(lf.safe_normalize))
+grad_power = jax.jit(jax.grad(lf.safe_pow, argnums=(0, 1)))
+grad_divide = jax.jit(jax.grad(safe_divide, argnums=(0, 1)))
+
+finite_floats = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, width=32)
+vectors = st.lists(finite_floats, min_size=3, max_size=3).map(lambda v: np.asarray(v, dtype=np.float32))
+tiny_vectors = st.lists(st.floats(-2.0 ** -53, 2.0 ** -53, width=32), min_size=3, max_size=3).map(
+    lambda v: np.asarray(v, dtype=np.float32))
+cosines = st.floats(min_value=-1.0, max_value=1.0, width=32)
+exponents = st.one_of(st.sampled_from([1.0, 2.0, 1e2, 1e3, 1e4]), st.floats(min_value=1.0, max_value=1e4, width=32))
+
+
+def _finite(*arrays) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(a)))) for a in arrays)
+
+
+# --------------------------------------------------------------------------------------- fixed points
+
+ZERO_CASES = [
+    # function, input, expected value, expected gradient (or Jacobian)
+    ("safe_norm", np.zeros(3), 0.0, np.zeros(3)),
+    ("safe_normalize", np.zeros(3), np.zeros(3), np.zeros((3, 3))),
+    ("safe_pow", (0.0, 5.0), 0.0, (0.0, 0.0)),
+    ("safe_pow", (0.0, 1.0), 0.0, (0.0, 0.0)),
+    ("safe_pow", (-0.5, 1e4), 0.0, (0.0, 0.0)),
+    ("safe_pow", (1.0, 1e4), 1.0, (1e4, 0.0)),  # d/dx x^n = n, d/dn x^n = x^n log x = 0 at x = 1
+    ("safe_pow", (1e-30, 1e4), 0.0, (0.0, 0.0)),
+    ("safe_divide", (1.0, 0.0), 0.0, (0.0, 0.0)),
+    ("safe_divide", (0.0, 0.0), 0.0, (0.0, 0.0)),
+    ("safe_divide", (3.0, 2.0), 1.5, (0.5, -0.75)),
+]
+
+
+@pytest.mark.parametrize("name, args, value, gradient", ZERO_CASES,
+                         ids=[f"{c[0]}{c[1] if isinstance(c[1], tuple) else '(0)'}" for c in ZERO_CASES])
+def test_values_and_gradients_at_special_points(name, args, value, gradient):
+    if name == "safe_norm":
+        got, grad = norm(jnp.asarray(args, jnp.float32)), grad_norm(jnp.asarray(args, jnp.float32))
+    elif name == "safe_normalize":
+        got, grad = normalize(jnp.asarray(args, jnp.float32)), jac_normalize(jnp.asarray(args, jnp.float32))
+    else:
+        fn, grad_fn = (power, grad_power) if name == "safe_pow" else (divide, grad_divide)
+        x = tuple(jnp.float32(a) for a in args)
+        got, grad = fn(*x), grad_fn(*x)
+    np.testing.assert_allclose(np.asarray(got), value, rtol=1e-6, atol=0)
+    for g, expected in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(gradient)):
+        np.testing.assert_allclose(np.asarray(g), expected, rtol=1e-6, atol=0)
+
+
+def test_small_helpers():
+    np.testing.assert_array_equal(np.asarray(clamp01(jnp.array([-1.0, 0.25, 2.0]))), [0.0, 0.25, 1.0])
+    np.testing.assert_array_equal(np.asarray(positive_part(jnp.array([-1.0, 0.0, 2.0]))), [0.0, 0.0, 2.0])
+    np.testing.assert_allclose(np.asarray(dot(jnp.ones((4, 3)), jnp.array([1.0, 2.0, 3.0]))), np.full(4, 6.0),
+                               rtol=0, atol=0)
+
+
+# -------------------------------------------------------------------------------------- properties
+
+@given(vectors)
+def test_safe_norm_matches_numpy_with_finite_gradient(v):
+    expected = np.linalg.norm(v.astype(np.float64))
+    np.testing.assert_allclose(float(norm(v)), expected, rtol=2e-7 * 4, atol=1e-15)
+    grad = np.asarray(grad_norm(v))
+    assert _finite(grad)
+    if expected > 1e-6:
+        np.testing.assert_allclose(grad, v / expected, rtol=1e-5, atol=1e-6)  # d|v| = v / |v|
+
+
+@given(st.one_of(vectors, tiny_vectors))
+def test_safe_normalize_is_unit_or_zero_with_finite_jacobian(v):
+    out, jac = np.asarray(normalize(v)), np.asarray(jac_normalize(v))
+    assert _finite(out, jac)
+    length = np.linalg.norm(v.astype(np.float64))
+    if length > 1e-10:
+        np.testing.assert_allclose(np.linalg.norm(out), 1.0, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(out, v / length, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(jac @ out, 0.0, rtol=0, atol=1e-3 / length)  # no radial component
+    elif length < 1e-15:  # inside the zero tolerance (|v|^2 <= 1e-30): zero, zero Jacobian
+        assert np.all(out == 0) and np.all(jac == 0)
+
+
+@given(cosines, exponents)
+def test_safe_pow_matches_numpy_with_finite_gradients(x, n):
+    x32, n32 = np.float32(x), np.float32(n)
+    expected = max(float(x32), 0.0) ** float(n32)
+    # exp(n log x) in float32: relative error ~ (1 + |n log x|) * eps, i.e. up to ~70 eps where x^n ~ 1e-30.
+    np.testing.assert_allclose(float(power(x32, n32)), expected, rtol=1e-5, atol=1e-30)
+    dx, dn = (float(g) for g in grad_power(x32, n32))
+    assert np.isfinite(dx) and np.isfinite(dn)
+    if x32 > 1e-3:
+        np.testing.assert_allclose(dx, float(n32) * float(x32) ** (float(n32) - 1), rtol=1e-4, atol=1e-30)
+        np.testing.assert_allclose(dn, expected * np.log(float(x32)), rtol=1e-4, atol=1e-30)
+    if x32 <= 0:
+        assert dx == 0 and dn == 0
+
+
+@given(st.floats(0.0, 1.0 + 2.0 ** -20, width=32), st.floats(1.0, 1e4, width=32))
+def test_safe_pow_at_float32_cosines_slightly_above_one(x, n):
+    """Dot products of unit vectors can exceed 1 by an ulp or two; the lobe must stay finite and ~1 there."""
+    value = float(power(np.float32(x), np.float32(n)))
+    assert np.isfinite(value) and value <= np.exp(float(n) * 2.0 ** -20 * 1.01)
+
+
+@given(finite_floats, st.one_of(st.just(0.0), finite_floats.filter(lambda d: abs(d) > 1e-3)))
+def test_safe_divide_matches_division_with_finite_gradients(a, b):
+    got = float(divide(np.float32(a), np.float32(b)))
+    if b == 0:
+        assert got == 0.0
+    else:
+        np.testing.assert_allclose(got, np.float32(a) / np.float32(b), rtol=1e-6, atol=0)
+    assert all(np.isfinite(float(g)) for g in grad_divide(np.float32(a), np.float32(b)))
+
+
+def test_safe_pow_gradients_finite_in_float64_at_extremes(x64):
+    x = jnp.array([0.0, 1e-300, 1e-31, 1e-29, 0.5, 1.0 - 1e-12, 1.0])
+    for n in (1.0, 1e4):
+        grads = jax.vmap(jax.grad(lf.safe_pow, argnums=(0, 1)), in_axes=(0, None))(x, jnp.float64(n))
+        assert _finite(*grads) and _finite(lf.safe_pow(x, n))
+    np.testing.assert_allclose(np.asarray(lf.safe_pow(x, 1e4))[4:], [0.5 ** 1e4, (1 - 1e-12) ** 1e4, 1.0],
+                               rtol=1e-12, atol=1e-300)
