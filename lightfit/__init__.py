@@ -4,6 +4,7 @@ Given photographs of an object whose mesh, camera and material are known, recove
 The public surface is re-exported here; modules are free to change behind it.
 """
 
+from lightfit.batch import BatchStats, fit_batch, fit_captures
 from lightfit.effects import Effects, traced_primitives, traced_terms
 from lightfit.fit import FitOptions, fit, fit_observations, fit_problem
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
@@ -34,10 +35,10 @@ from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 __version__ = "0.1.0"
 
 __all__ = [
-    "AmbientLight", "AreaLight", "Camera", "CramerRaoBound", "DirectionalLight", "Effects", "FitOptions",
+    "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects", "FitOptions",
     "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material", "Mesh", "NoiseModel",
     "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor", "Surface", "area_light_axes",
-    "area_light_samples", "build_problem", "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_observations",
+    "area_light_samples", "build_problem", "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
     "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "rasterize", "render", "render_gbuffer",
     "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",

@@ -261,12 +261,34 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
     return free, tuple(held)
 
 
+def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
+            ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False, fit_albedo_scale: bool = False,
+            shading: str = "pixel", specular_model: str = "phong", specular: bool | None = None
+            ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
+    """The effects to trace, the free parameters and what is held (in words) for a fit of this rig."""
+    if kinds is None:
+        if initial_rig is None:
+            raise InvalidSceneError("fit: give the light kinds to fit (kinds=...) or an initial_rig")
+        kinds = initial_rig.kinds
+    kinds = tuple(kinds)
+    if initial_rig is not None and initial_rig.kinds != kinds:
+        raise InvalidSceneError(f"fit: initial_rig has lights {initial_rig.kinds}, kinds says {kinds}")
+    if specular is None:
+        specular = bool(np.any(np.asarray(material.ks) > 0)) or fit_ks
+    fixed_ambient = initial_rig is not None and bool(np.any(np.asarray(initial_rig.ambient.intensity) > 0))
+    effects = Effects(light_kinds=kinds, ambient=ambient or fixed_ambient, specular=specular,
+                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source)
+    free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
+                                 albedo_scale=fit_albedo_scale, effects=effects)
+    return effects, free, held
+
+
 def fit_observations(mesh: Mesh, material: Material, observations: list[Observation], *, kinds=None,
                      initial_rig: LightRig | None = None, sensor: Sensor | None = None,
                      noise: NoiseModel | None = None, ambient: bool = True, fit_shininess: bool = True,
                      fit_ks: bool = False, fit_albedo_scale: bool = False, shading: str = "pixel",
                      specular_model: str = "phong", options: FitOptions = FitOptions(),
-                     specular: bool | None = None) -> FitResult:
+                     specular: bool | None = None, templates: tuple | None = None) -> FitResult:
     """Fit one light rig shared by all ``observations`` (a joint multi-view fit).
 
     Args:
@@ -275,47 +297,59 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
         kinds: light kinds to fit, e.g. ``("directional", "point")``; taken from ``initial_rig`` if omitted.
         initial_rig: a starting guess (its kinds define the rig); without it the closed-form init is used.
         sensor: exposure and encoding of the photos (default linear, exposure 1).
-        noise: the camera's noise model; enables whitening (and calibrated error bars).
+        noise: the camera's noise model; enables whitening (and calibrated error bars). Without one all
+            residuals weigh 1 and error bars are scaled by the reduced chi-square.
         ambient, fit_shininess, fit_ks, fit_albedo_scale: what is free (see `FreeParameters`).
         shading, specular_model: as in `Effects`.
         options: solver settings.
         specular: force the specular term on/off (default: on when ``material.ks > 0`` or ``fit_ks``).
+        templates: per light, a light (or ``None``) whose fixed attributes the closed-form candidates keep
+            (point attenuation; area size, normal and samples); default the initial rig's lights.
     """
-    if kinds is None:
-        if initial_rig is None:
-            raise InvalidSceneError("fit: give the light kinds to fit (kinds=...) or an initial_rig")
-        kinds = initial_rig.kinds
-    kinds = tuple(kinds)
-    if initial_rig is not None and initial_rig.kinds != kinds:
-        raise InvalidSceneError(f"fit: initial_rig has lights {initial_rig.kinds}, kinds says {kinds}")
+    effects, free, held = prepare(mesh, material, kinds=kinds, initial_rig=initial_rig, ambient=ambient,
+                                  fit_shininess=fit_shininess, fit_ks=fit_ks, fit_albedo_scale=fit_albedo_scale,
+                                  shading=shading, specular_model=specular_model, specular=specular)
     sensor = Sensor() if sensor is None else sensor
-    if specular is None:
-        specular = bool(np.any(np.asarray(material.ks) > 0)) or fit_ks
-    fixed_ambient = initial_rig is not None and bool(np.any(np.asarray(initial_rig.ambient.intensity) > 0))
-    effects = Effects(light_kinds=kinds, ambient=ambient or fixed_ambient, specular=specular,
-                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source)
-    free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
-                                 albedo_scale=fit_albedo_scale, effects=effects)
-    problem, layout = build_problem(mesh, material, observations, effects, sensor, noise,
-                                    pixel_fraction=options.pixel_fraction, seed=options.seed)
-    templates = initial_rig.lights if initial_rig is not None else None
+    problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
+                               pixel_fraction=options.pixel_fraction, seed=options.seed)
+    if templates is None and initial_rig is not None:
+        templates = initial_rig.lights
     result = fit_problem(problem, free, options=options, initial_rig=initial_rig, noise=noise, templates=templates)
     return dataclasses.replace(result, held=held + result.held)
 
 
+def capture_noise(capture) -> NoiseModel | None:
+    """The capture's noise model when it is calibrated (shot or read noise given), else ``None``."""
+    noise = capture.noise
+    return noise if noise.gain > 0 or noise.read_sigma > 0 else None
+
+
+def capture_settings(capture, kinds=None) -> dict:
+    """Keyword arguments of `fit_observations` / `prepare` that a capture folder specifies."""
+    kinds = tuple(kinds) if kinds is not None else tuple(capture.rig_kinds)
+    same_rig = kinds == tuple(capture.rig_kinds)
+    return dict(kinds=kinds, initial_rig=capture.initial_rig if same_rig else None, ambient=capture.ambient,
+                fit_shininess=capture.fit_shininess, fit_ks=capture.fit_ks,
+                fit_albedo_scale=capture.fit_albedo_scale, shading=capture.shading,
+                specular_model=capture.specular_model)
+
+
+def capture_observations(capture) -> list[Observation]:
+    return [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name) for view in capture.views]
+
+
 def fit(capture, *, kinds=None, options: FitOptions = FitOptions(), per_image: bool = False):
     """Fit a `lightfit.capture.Capture`: one rig shared by all its images, or with ``per_image=True`` one
-    independent fit per image (a list of results, in image order)."""
-    kinds = tuple(kinds) if kinds is not None else tuple(capture.rig_kinds)
-    initial_rig = capture.initial_rig if capture.initial_rig is not None and capture.initial_rig.kinds == kinds \
-        else None
-    observations = [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name)
-                    for view in capture.views]
-    common = dict(kinds=kinds, initial_rig=initial_rig, sensor=capture.sensor, noise=capture.noise,
-                  ambient=capture.ambient, fit_shininess=capture.fit_shininess, fit_ks=capture.fit_ks,
-                  fit_albedo_scale=capture.fit_albedo_scale, shading=capture.shading,
-                  specular_model=capture.specular_model, options=options)
-    if per_image:
-        return [fit_observations(capture.mesh, capture.material, [obs], **common) for obs in observations]
-    return fit_observations(capture.mesh, capture.material, observations, **common)
+    independent fit per image, solved together as a batch (a list of results, in image order).
 
+    ``kinds`` overrides the capture's rig kinds (its initial guesses are then not used).
+    """
+    settings = capture_settings(capture, kinds)
+    if per_image:
+        from lightfit.batch import fit_per_image  # batch builds on this module
+
+        return fit_per_image(capture, settings, options=options)
+    same_rig = settings["kinds"] == tuple(capture.rig_kinds)
+    templates = tuple(spec.init for spec in capture.rig_spec) if same_rig else None
+    return fit_observations(capture.mesh, capture.material, capture_observations(capture), sensor=capture.sensor,
+                            noise=capture_noise(capture), options=options, templates=templates, **settings)

@@ -144,8 +144,12 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
             keep = max(1, int(round(pixel_fraction * len(index))))
             index = np.sort(rng.choice(index, size=keep, replace=False)) if len(index) else index
         compact, index = gbuffer.compact(index)
+        values = to_linear(view.pixels, sensor).reshape(-1, 3)[index]
+        if not np.all(np.isfinite(values)):
+            raise InvalidSceneError(f"{view.name}: {int(np.sum(~np.isfinite(values).all(axis=1)))} foreground "
+                                    "pixels are NaN or infinite")
         gbuffers.append(compact)
-        observed.append(to_linear(view.pixels, sensor).reshape(-1, 3)[index])
+        observed.append(values)
         view_index.append(np.full(len(index), number))
         indices.append(index)
     total = sum(len(index) for index in indices)

@@ -172,11 +172,15 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     constrained = ~covariance.unconstrained
     correlation = covariance.correlation
     status, success = status_text(status_index)
-    if not finite or not np.all(np.isfinite(values)):
+    if finite and np.all(np.isfinite(values)):
+        flags = _flags(problem, free, rig, names, values, std, constrained, correlation, reduced)
+    else:
+        # Keep the result free of NaN/Inf: zeros with a status and a flag that say what happened.
         status, success = "non-finite values met", False
         values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
-        chi2 = reduced = float("nan")
-    flags = _flags(problem, free, rig, names, values, std, constrained, correlation, reduced)
+        std = np.nan_to_num(std, nan=0.0, posinf=0.0, neginf=0.0)
+        chi2 = reduced = 0.0
+        flags = ("the residuals or their Jacobian are not finite at the solution: nothing is constrained",)
     return FitResult(
         rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,
         covariance=covariance.matrix, correlation=correlation, direction_std_deg=_direction_std(names, std, free),
