@@ -24,7 +24,8 @@ File paths inside ``scene.json`` are relative to the folder; absolute paths and 
 
 Images are read and written with OpenCV (BGR on disk, RGB here). OpenEXR support is enabled through
 ``OPENCV_IO_ENABLE_OPENEXR`` when this module is imported before OpenCV reads its first EXR; OpenCV builds
-without OpenEXR (some pip wheels) read and write linear float32 TIFF instead, which this module treats the same.
+without OpenEXR (some pip wheels) read and write linear float32 TIFF instead, which this module treats the
+same.
 """
 
 from __future__ import annotations
@@ -88,8 +89,8 @@ class View:
     Attributes:
         name: a short unique name (the image file's stem, e.g. ``"view_000"``).
         camera: the OpenCV pinhole camera; ``camera.width x camera.height`` is the image size.
-        pixels: ``(H, W, 3)`` float32 stored values in ``[0, 1]`` (code / max code for integer files), *encoded as
-            stored*: sRGB-encoded when the capture's sensor is sRGB. See `Capture.linear_pixels`.
+        pixels: ``(H, W, 3)`` float32 stored values in ``[0, 1]`` (code / max code for integer files),
+            *encoded as stored*: sRGB-encoded when the capture's sensor is sRGB. See `Capture.linear_pixels`.
         mask: ``(H, W)`` bool, True where the pixel may be used, or ``None`` (use every pixel).
         saturated: ``(H, W)`` bool, True where any channel sits at the top code (``>= 1.0`` for float files);
             a fit should leave these pixels out.
@@ -129,7 +130,8 @@ class LightSpec:
 
     def __post_init__(self):
         if self.kind not in LIGHT_KINDS:
-            raise CaptureError(f"light spec: unknown light kind {self.kind!r}; expected one of {sorted(LIGHT_KINDS)}")
+            raise CaptureError(f"light spec: unknown light kind {self.kind!r}; "
+                               f"expected one of {sorted(LIGHT_KINDS)}")
         if self.init is not None and self.init.kind != self.kind:
             raise CaptureError(f"light spec: a {self.kind} light cannot start from a {self.init.kind} guess")
 
@@ -149,7 +151,8 @@ class Capture:
         shading: ``"pixel"`` or ``"vertex"``.
         specular_model: ``"phong"`` or ``"blinn"``.
         sensor: exposure and encoding (``sensor.srgb`` is the file's color space).
-        noise: the known noise calibration and file encoding (``bit_depth``, ``srgb``, ``gain``, ``read_sigma``).
+        noise: the known noise calibration and file encoding (``bit_depth``, ``srgb``, ``gain``,
+            ``read_sigma``).
         views: the photographs, in ``scene.json`` order.
         name: an optional scene name.
     """
@@ -196,8 +199,8 @@ class Capture:
     def effects(self) -> Effects:
         """The terms a fit of this capture traces.
 
-        Unlike ``Effects.of(scene)`` this does not look at light values: ambient is traced whenever the rig has
-        an ambient term (and ``ka`` is not zero), specular whenever ``ks > 0`` or ``ks`` is fitted.
+        Unlike ``Effects.of(scene)`` this does not look at light values: ambient is traced whenever the rig
+        has an ambient term (and ``ka`` is not zero), specular whenever ``ks > 0`` or ``ks`` is fitted.
         """
         ka = np.asarray(self.material.ka)
         ks = np.asarray(self.material.ks)
@@ -381,23 +384,31 @@ def _load_json(path: Path, label: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as error:
-        raise CaptureError(f"{label}: invalid JSON at line {error.lineno}, column {error.colno}: {error.msg}") from None
+        raise CaptureError(
+            f"{label}: invalid JSON at line {error.lineno}, column {error.colno}: {error.msg}") from None
 
 
 # ----------------------------------------------------------------------------------------- JSON of lights
 
 
-def _floats(x) -> list[float]:
-    return [float(v) for v in np.asarray(x, dtype=np.float64).reshape(-1)]
+def _floats(x) -> list:
+    """Plain floats, shape kept (nested lists). float32 values are written in their shortest form (``0.8``,
+    not ``0.800000011920929``), which still parses back to the very same float32."""
+    array = np.asarray(x)
+    if array.dtype == np.float32:
+        shortest = [float(str(value)) for value in array.reshape(-1)]  # str(np.float32): shortest round trip
+        return np.array(shortest, dtype=np.float64).reshape(array.shape).tolist()
+    return np.asarray(array, dtype=np.float64).tolist()
 
 
 def light_to_json(light: Light | AmbientLight) -> dict:
-    """A light as a JSON-compatible dict with its ``kind`` and parameters (plain floats; float32 values round-trip
-    exactly). Ambient lights have kind ``"ambient"``."""
+    """A light as a JSON-compatible dict with its ``kind`` and parameters (plain floats; float32 values
+    round-trip exactly). Ambient lights have kind ``"ambient"``."""
     if isinstance(light, AmbientLight):
         return {"kind": "ambient", "intensity": _floats(light.intensity)}
     if isinstance(light, DirectionalLight):
-        return {"kind": "directional", "direction": _floats(light.direction), "intensity": _floats(light.intensity)}
+        return {"kind": "directional", "direction": _floats(light.direction),
+                "intensity": _floats(light.intensity)}
     if isinstance(light, PointLight):
         return {"kind": "point", "position": _floats(light.position), "intensity": _floats(light.intensity),
                 "attenuation": _floats(light.attenuation)}
@@ -443,7 +454,8 @@ def _light_from_node(node: _Node, kind: str | None = None, *, samples_per_side: 
         raise node["size"].expected("two side lengths > 0")
     samples = node["samples_per_side"].integer(minimum=1) if node.has("samples_per_side") else None
     if samples is not None and samples_per_side is not None and samples != samples_per_side:
-        raise node["samples_per_side"].error(f"the rig says samples_per_side {samples_per_side}, the init {samples}")
+        raise node["samples_per_side"].error(
+            f"the rig says samples_per_side {samples_per_side}, the init {samples}")
     samples = samples or samples_per_side or _DEFAULT_AREA_SAMPLES
     return AreaLight(center=node["center"].array((3,)), normal=node["normal"].direction(), size=size,
                      intensity=intensity, samples_per_side=samples)
@@ -452,8 +464,8 @@ def _light_from_node(node: _Node, kind: str | None = None, *, samples_per_side: 
 def light_from_json(data: dict, *, kind: str | None = None, file: str = "<json>", path: str = "light"
                     ) -> Light | AmbientLight:
     """The inverse of `light_to_json`. ``kind`` (if given) is the expected kind and the ``"kind"`` key may be
-    omitted. Missing ``intensity`` is 1, missing point ``attenuation`` is inverse-square ``(0, 0, 1)``, missing
-    area ``size`` is ``(1, 1)``.
+    omitted. Missing ``intensity`` is 1, missing point ``attenuation`` is inverse-square ``(0, 0, 1)``,
+    missing area ``size`` is ``(1, 1)``.
 
     Raises:
         CaptureError: naming ``file`` and the JSON path (``path`` is the path of ``data`` itself).
@@ -473,10 +485,12 @@ def _rig_from_node(node: _Node) -> LightRig:
     if node.has("ambient"):
         ambient = _light_from_node(node["ambient"], "ambient")
     lights_node = node.get("lights")
-    lights = [] if lights_node is None else [_light_from_node(item) for item in lights_node.items()]
-    for item, light in zip([] if lights_node is None else lights_node.items(), lights):
+    lights = []
+    for item in [] if lights_node is None else lights_node.items():
+        light = _light_from_node(item)
         if isinstance(light, AmbientLight):
             raise item["kind"].error("an ambient light belongs in rig.ambient, not in rig.lights")
+        lights.append(light)
     return LightRig(lights, ambient)
 
 
@@ -507,8 +521,8 @@ def material_from_json(data: dict, *, file: str = "<json>", path: str = "materia
 
 def camera_to_json(camera: Camera) -> dict:
     """``{"K": 3x3, "R": 3x3, "t": [x, y, z], "width": W, "height": H}`` (OpenCV convention)."""
-    return {"K": np.asarray(camera.K, np.float64).tolist(), "R": np.asarray(camera.R, np.float64).tolist(),
-            "t": _floats(camera.t), "width": int(camera.width), "height": int(camera.height)}
+    return {"K": _floats(camera.K), "R": _floats(camera.R), "t": _floats(camera.t),
+            "width": int(camera.width), "height": int(camera.height)}
 
 
 def _camera_from_node(node: _Node) -> Camera:
@@ -540,14 +554,35 @@ def camera_to_opengl(camera: Camera) -> np.ndarray:
     return c2w
 
 
+def dumps_json(data: Any, indent: int = 2) -> str:
+    """JSON text with objects indented and arrays of numbers (vectors, matrices) kept on one line."""
+
+    def flat(value) -> bool:
+        return not isinstance(value, (dict, list)) or (
+            isinstance(value, list) and all(not isinstance(v, dict) and flat(v) for v in value))
+
+    def dump(value, level: int) -> str:
+        if isinstance(value, dict) and value:
+            pad = " " * (indent * (level + 1))
+            items = [f"{pad}{json.dumps(str(k))}: {dump(v, level + 1)}" for k, v in value.items()]
+            return "{\n" + ",\n".join(items) + "\n" + " " * (indent * level) + "}"
+        if isinstance(value, list) and value and not flat(value):
+            pad = " " * (indent * (level + 1))
+            items = ",\n".join(pad + dump(v, level + 1) for v in value)
+            return "[\n" + items + "\n" + " " * (indent * level) + "]"
+        return json.dumps(value, separators=(", ", ": "), allow_nan=False)
+
+    return dump(data, 0) + "\n"
+
+
 def write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write JSON atomically: to a temporary file in the same folder, then rename over ``path``."""
+    """Write JSON (`dumps_json`) atomically: to a temporary file in the same folder, renamed over ``path``."""
     path = Path(path)
+    text = dumps_json(data)
     handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            json.dump(data, stream, indent=2)
-            stream.write("\n")
+            stream.write(text)
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
@@ -600,8 +635,8 @@ def _decode(path: Path, label: str) -> np.ndarray:
     return image
 
 
-def read_image(path: str | os.PathLike, *, bit_depth: int, width: int | None = None, height: int | None = None,
-               label: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def read_image(path: str | os.PathLike, *, bit_depth: int, width: int | None = None,
+               height: int | None = None, label: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read an RGB photograph: ``(pixels (H, W, 3) float32, saturated (H, W) bool)``.
 
     ``pixels`` are stored values scaled to ``[0, 1]`` (code / max code; float files as stored). ``bit_depth``
@@ -629,7 +664,8 @@ def read_image(path: str | os.PathLike, *, bit_depth: int, width: int | None = N
                            f"(expected {kind[bit_depth]} image)")
     h, w = rgb.shape[:2]
     if (width is not None and w != width) or (height is not None and h != height):
-        raise CaptureError(f"{label}: the image is {w}x{h} (width x height) but its camera is {width}x{height}")
+        raise CaptureError(
+            f"{label}: the image is {w}x{h} (width x height) but its camera is {width}x{height}")
     if found == 32:
         pixels = rgb.astype(np.float32)
         bad = ~np.isfinite(pixels)
@@ -661,8 +697,8 @@ def read_mask(path: str | os.PathLike, *, width: int, height: int, label: str | 
 
 
 def encode_image(pixels: np.ndarray, bit_depth: int) -> np.ndarray:
-    """Stored values in ``[0, 1]`` to the array written to disk: ``uint8``/``uint16`` codes (rounded) or float32.
-    Integer arrays of the right dtype pass through."""
+    """Stored values in ``[0, 1]`` to the array written to disk: ``uint8``/``uint16`` codes (rounded) or
+    float32. Integer arrays of the right dtype pass through."""
     pixels = np.asarray(pixels)
     if bit_depth == 32:
         return pixels.astype(np.float32)
@@ -692,12 +728,13 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *, bit_depth: int) 
 # ----------------------------------------------------------------------------------------------------- mesh
 
 
-def load_mesh(path: str | os.PathLike, *, texture: np.ndarray | None = None, label: str | None = None) -> Mesh:
+def load_mesh(path: str | os.PathLike, *, texture: np.ndarray | None = None,
+              label: str | None = None) -> Mesh:
     """Read a mesh file with trimesh (``process=False``: vertices are kept as stored) into a validated `Mesh`.
 
     Vertex normals come from the file where it has them (else trimesh computes them); vertex colors are used
-    when present. ``texture`` (linear ``(Ht, Wt, 3)``) needs UVs in the file; without it, a texture embedded in
-    the mesh's material (OBJ+MTL, GLB) is used.
+    when present. ``texture`` (linear ``(Ht, Wt, 3)``) needs UVs in the file; without it, a texture embedded
+    in the mesh's material (OBJ+MTL, GLB) is used.
 
     Raises:
         CaptureError: naming the file, when it is missing or unreadable, has no faces, NaN vertices or face
@@ -740,8 +777,8 @@ def load_mesh(path: str | os.PathLike, *, texture: np.ndarray | None = None, lab
     if texture is None:
         uvs = None
     try:
-        return Mesh.from_arrays(vertices, faces, normals, vertex_colors=vertex_colors, uvs=uvs, texture=texture,
-                                name=label)
+        return Mesh.from_arrays(vertices, faces, normals, vertex_colors=vertex_colors, uvs=uvs,
+                                texture=texture, name=label)
     except InvalidSceneError as error:
         raise CaptureError(str(error)) from None
 
@@ -768,8 +805,8 @@ def _sees_mesh(mesh: Mesh, camera: Camera) -> bool:
 
 # --------------------------------------------------------------------------------------------------- reader
 
-_SCENE_KEYS = ("format_version", "name", "description", "mesh", "texture", "material", "rig", "fit", "shading",
-               "specular_model", "sensor", "images", "cameras")
+_SCENE_KEYS = ("format_version", "name", "description", "mesh", "texture", "material", "rig", "fit",
+               "shading", "specular_model", "sensor", "images", "cameras")
 _TRANSFORMS_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h")
 _DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
 
@@ -881,6 +918,8 @@ def _intrinsic(frame: _Node, top: _Node, key: str) -> float | None:
 def _read_views_from_transforms(node: _Node, root: Path, noise: NoiseModel) -> list[View]:
     transforms_path, _ = _inside(node, root)
     label = str(transforms_path)
+    if not transforms_path.is_file():
+        raise CaptureError(f"{label} ({node.file}: {node.path}): file not found")
     top = _Node(_load_json(transforms_path, label), "", label)
     top.obj()
     for key in _DISTORTION:
@@ -900,7 +939,8 @@ def _read_views_from_transforms(node: _Node, root: Path, noise: NoiseModel) -> l
         shape = (4, 4) if isinstance(matrix, list) and len(matrix) == 4 else (3, 4)
         c2w = frame["transform_matrix"].array(shape)
         if not np.allclose(c2w[:3, :3] @ c2w[:3, :3].T, np.eye(3), atol=1e-4):
-            raise frame["transform_matrix"].expected("a rigid camera-to-world transform (rotation + translation)")
+            raise frame["transform_matrix"].expected(
+                "a rigid camera-to-world transform (rotation + translation)")
         width, height = _intrinsic(frame, top, "w"), _intrinsic(frame, top, "h")
         if width is None or height is None:
             image = _decode(path, f"{path} ({file_node.file}: {file_node.path})")
@@ -970,16 +1010,19 @@ def read_capture(path: str | os.PathLike) -> Capture:
     sensor, noise = _read_sensor(top.get("sensor"))
 
     if top.has("cameras") and top.has("images"):
-        raise top["images"].error("give either images (with cameras) or cameras (a transforms.json), not both")
+        raise top["images"].error(
+            "give either images (with cameras) or cameras (a transforms.json), not both")
     if top.has("cameras"):
         views = _read_views_from_transforms(top["cameras"], root, noise)
     else:
         views = _read_views_from_scene(top["images"], root, noise)
     for index, view in enumerate(views):
         if not _sees_mesh(mesh, view.camera):
-            where = f"images[{index}].camera" if top.has("images") else f"{top['cameras'].value}: frames[{index}]"
-            raise CaptureError(f"{label}: {where}: the camera sees none of the mesh (is the pose world-to-camera, "
-                               "OpenCV convention?)")
+            where = (f"{label}: images[{index}].camera" if top.has("images")
+                     else f"{_inside(top['cameras'], root)[0]}: frames[{index}].transform_matrix")
+            raise CaptureError(
+                f"{where}: the camera sees none of the mesh (check the pose and its convention: "
+                "world-to-camera OpenCV in scene.json, camera-to-world OpenGL in transforms.json)")
     return Capture(root=root, mesh=mesh, material=material, rig_spec=rig_spec, ambient=ambient,
                    initial_ambient=initial_ambient, fit_shininess=fit["shininess"], fit_ks=fit["ks"],
                    fit_albedo_scale=fit["albedo_scale"], shading=shading, specular_model=specular_model,
@@ -1031,33 +1074,46 @@ def _noise_to_json(noise: NoiseModel) -> dict:
 # --------------------------------------------------------------------------------------------------- writer
 
 
-def _rig_spec_json(rig_kinds, initial_rig: LightRig | None, ambient: bool, area_samples: int) -> dict:
-    if initial_rig is not None:
-        if rig_kinds is not None and tuple(rig_kinds) != initial_rig.kinds:
-            raise CaptureError(f"write_capture: rig_kinds {tuple(rig_kinds)} differ from the initial rig's "
-                               f"{initial_rig.kinds}")
-        rig_kinds = initial_rig.kinds
-    if rig_kinds is None:
-        raise CaptureError("write_capture: give rig_kinds or initial_rig")
+def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None) -> dict:
     lights = []
-    for index, kind in enumerate(rig_kinds):
-        if kind not in LIGHT_KINDS:
-            raise CaptureError(f"write_capture: rig_kinds[{index}]: unknown light kind {kind!r}; "
-                               f"expected one of {sorted(LIGHT_KINDS)}")
-        entry: dict[str, Any] = {"kind": kind}
-        if kind == "area":
-            entry["samples_per_side"] = (int(initial_rig.lights[index].samples_per_side) if initial_rig
-                                         else int(area_samples))
-        if initial_rig is not None:
-            init = light_to_json(initial_rig.lights[index])
+    for spec in specs:
+        entry: dict[str, Any] = {"kind": spec.kind}
+        if spec.kind == "area":
+            entry["samples_per_side"] = int(spec.init.samples_per_side if spec.init is not None
+                                            else spec.samples_per_side)
+        if spec.init is not None:
+            init = light_to_json(spec.init)
             init.pop("kind")
             init.pop("samples_per_side", None)
             entry["init"] = init
         lights.append(entry)
     ambient_json: Any = bool(ambient)
-    if ambient and initial_rig is not None:
-        ambient_json = {"init": {"intensity": _floats(initial_rig.ambient.intensity)}}
+    if ambient and initial_ambient is not None:
+        ambient_json = {"init": {"intensity": _floats(initial_ambient.intensity)}}
     return {"ambient": ambient_json, "lights": lights}
+
+
+def _rig_specs(rig_kinds, initial_rig: LightRig | None, rig_spec, area_samples: int) -> tuple[LightSpec, ...]:
+    given = sum(x is not None for x in (rig_kinds, initial_rig, rig_spec))
+    if rig_spec is not None:
+        if given > 1:
+            raise CaptureError("write_capture: give rig_spec alone, or rig_kinds and/or initial_rig")
+        return tuple(rig_spec)
+    if initial_rig is not None:
+        if rig_kinds is not None and tuple(rig_kinds) != initial_rig.kinds:
+            raise CaptureError(f"write_capture: rig_kinds {tuple(rig_kinds)} differ from the initial rig's "
+                               f"{initial_rig.kinds}")
+        return tuple(LightSpec(light.kind, light, getattr(light, "samples_per_side", area_samples))
+                     for light in initial_rig.lights)
+    if rig_kinds is None:
+        raise CaptureError("write_capture: give rig_kinds, initial_rig or rig_spec")
+    specs = []
+    for index, kind in enumerate(rig_kinds):
+        if kind not in LIGHT_KINDS:
+            raise CaptureError(f"write_capture: rig_kinds[{index}]: unknown light kind {kind!r}; "
+                               f"expected one of {sorted(LIGHT_KINDS)}")
+        specs.append(LightSpec(kind, None, area_samples))
+    return tuple(specs)
 
 
 def _image_suffix(bit_depth: int, float_suffix: str | None) -> str:
@@ -1066,36 +1122,58 @@ def _image_suffix(bit_depth: int, float_suffix: str | None) -> str:
     return float_suffix or float_image_suffix()
 
 
+def check_destination(path: str | os.PathLike, *, overwrite: bool = False) -> None:
+    """Raise `CaptureError` unless `write_capture` may create ``path``: it must not exist, be an empty folder,
+    or (with ``overwrite``) be a capture folder (never any other non-empty folder)."""
+    root = Path(path)
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise CaptureError(f"{root}: exists and is not a folder")
+    if any(root.iterdir()):
+        if not overwrite:
+            raise CaptureError(f"{root}: the folder exists and is not empty "
+                               "(overwrite it with overwrite=True / --overwrite)")
+        if not (root / SCENE_FILE).is_file():
+            raise CaptureError(f"{root}: refusing to overwrite a non-empty folder that is not a capture")
+
+
 def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras: Sequence[Camera],
                   images: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] | None = None,
                   rig_kinds: Sequence[str] | None = None, initial_rig: LightRig | None = None,
-                  ambient: bool = True, area_samples: int = _DEFAULT_AREA_SAMPLES,
+                  rig_spec: Sequence[LightSpec] | None = None, ambient: bool = True,
+                  initial_ambient: AmbientLight | None = None, area_samples: int = _DEFAULT_AREA_SAMPLES,
                   sensor: Sensor | None = None, noise: NoiseModel | None = None,
                   texture: np.ndarray | None = None, fit_shininess: bool = True, fit_ks: bool = False,
                   fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
                   cameras_format: str = "scene", mesh_file: str = "mesh.ply", name: str | None = None,
-                  truth: Truth | None = None, float_suffix: str | None = None, overwrite: bool = False) -> Path:
+                  truth: Truth | None = None, float_suffix: str | None = None,
+                  overwrite: bool = False) -> Path:
     """Write a capture folder (format_version 1); the whole folder appears at once (written to a temporary
     sibling folder, then renamed).
 
     Args:
-        path: the folder to create. It must not exist, or be empty, or (with ``overwrite``) be a capture folder.
-        mesh: a ``trimesh.Trimesh``, written to ``mesh_file`` (binary PLY by default, with vertex normals and UVs).
+        path: the folder to create. It must not exist, or be empty, or (with ``overwrite``) be a capture
+            folder.
+        mesh: a ``trimesh.Trimesh``, written to ``mesh_file`` (binary PLY by default, with vertex normals and
+            UVs).
         material: the known material (``shininess`` is the fit's initial value when it is fitted).
         cameras: one OpenCV camera per image.
-        images: ``(H, W, 3)`` RGB stored values: ``uint8``/``uint16`` codes, or floats in ``[0, 1]`` (encoded as
-            the file: sRGB when ``sensor.srgb``) that are rounded to ``noise.bit_depth`` bits; float32 for
+        images: ``(H, W, 3)`` RGB stored values: ``uint8``/``uint16`` codes, or floats in ``[0, 1]`` (encoded
+            as the file: sRGB when ``sensor.srgb``) that are rounded to ``noise.bit_depth`` bits; float32 for
             ``bit_depth`` 32.
         masks: optional ``(H, W)`` bool masks per image (``None`` entries: no mask).
-        rig_kinds, initial_rig: the rig to fit: its kinds, and optionally a full initial guess (its kinds are
-            used when ``rig_kinds`` is omitted; its ambient becomes the ambient initial guess).
+        rig_kinds, initial_rig, rig_spec: the rig to fit: its kinds, and optionally a full initial guess (its
+            kinds are used when ``rig_kinds`` is omitted; its ambient becomes the ambient initial guess); or,
+            most generally, one `LightSpec` per light.
         ambient: whether the rig to fit has an ambient term.
-        area_samples: ``samples_per_side`` of area lights without an initial guess.
+        initial_ambient: the ambient initial guess (default: ``initial_rig``'s ambient, if given).
+        area_samples: ``samples_per_side`` of area lights given by kind only.
         sensor: exposure and color space (default: exposure 1, sRGB).
-        noise: file bit depth and known noise calibration (default: 8-bit, no noise); ``noise.srgb`` must agree
-            with ``sensor.srgb``.
-        texture: optional linear ``(Ht, Wt, 3)`` albedo texture, written as sRGB 8-bit ``texture.png``; the mesh
-            needs UVs (``mesh.visual.uv``).
+        noise: file bit depth and known noise calibration (default: 8-bit, no noise); ``noise.srgb`` must
+            agree with ``sensor.srgb``.
+        texture: optional linear ``(Ht, Wt, 3)`` albedo texture, written as sRGB 8-bit ``texture.png``; the
+            mesh needs UVs (``mesh.visual.uv``).
         fit_shininess, fit_ks, fit_albedo_scale: the ``fit`` block.
         shading, specular_model: the shading model the photos follow.
         cameras_format: ``"scene"`` (cameras inside scene.json) or ``"transforms"`` (a NeRF-style
@@ -1110,40 +1188,41 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         The folder's path.
     """
     root = Path(path)
+    specs = _rig_specs(rig_kinds, initial_rig, rig_spec, area_samples)
+    if initial_ambient is None and initial_rig is not None:
+        initial_ambient = initial_rig.ambient
+    if not specs and not ambient:
+        raise CaptureError("write_capture: the rig has no lights and no ambient term: nothing to fit")
     sensor = Sensor(exposure=1.0, srgb=True) if sensor is None else sensor
     noise = NoiseModel(bit_depth=8, srgb=sensor.srgb) if noise is None else noise
     if noise.srgb != sensor.srgb:
-        raise CaptureError(f"write_capture: sensor.srgb ({sensor.srgb}) and noise.srgb ({noise.srgb}) disagree")
+        raise CaptureError(
+            f"write_capture: sensor.srgb ({sensor.srgb}) and noise.srgb ({noise.srgb}) disagree")
     if noise.bit_depth == 32 and sensor.srgb:
         raise CaptureError("write_capture: float (bit_depth 32) images must be linear (sensor.srgb=False)")
     if len(cameras) != len(images) or not cameras:
-        raise CaptureError(f"write_capture: need one camera per image and at least one, got {len(cameras)} cameras "
-                           f"and {len(images)} images")
+        raise CaptureError(f"write_capture: need one camera per image and at least one, got {len(cameras)} "
+                           f"cameras and {len(images)} images")
     masks = [None] * len(images) if masks is None else list(masks)
     if len(masks) != len(images):
         raise CaptureError(f"write_capture: got {len(masks)} masks for {len(images)} images")
     if shading not in _SHADING_MODES or specular_model not in _SPECULAR_MODELS:
-        raise CaptureError(f"write_capture: shading must be one of {_SHADING_MODES} and specular_model one of "
-                           f"{_SPECULAR_MODELS}, got {shading!r}, {specular_model!r}")
+        raise CaptureError(f"write_capture: shading must be one of {_SHADING_MODES} and specular_model one "
+                           f"of {_SPECULAR_MODELS}, got {shading!r}, {specular_model!r}")
     if cameras_format not in ("scene", "transforms"):
-        raise CaptureError(f"write_capture: cameras_format must be 'scene' or 'transforms', got {cameras_format!r}")
-    for index, (camera, image) in enumerate(zip(cameras, images)):
+        raise CaptureError(
+            f"write_capture: cameras_format must be 'scene' or 'transforms', got {cameras_format!r}")
+    for index, (camera, image) in enumerate(zip(cameras, images, strict=True)):
         if np.shape(image) != (camera.height, camera.width, 3):
-            raise CaptureError(f"write_capture: images[{index}] has shape {np.shape(image)}, its camera needs "
-                               f"({camera.height}, {camera.width}, 3)")
-    if root.exists():
-        if not root.is_dir():
-            raise CaptureError(f"{root}: exists and is not a folder")
-        if any(root.iterdir()):
-            if not overwrite:
-                raise CaptureError(f"{root}: the folder exists and is not empty (pass overwrite to replace it)")
-            if not (root / SCENE_FILE).is_file():
-                raise CaptureError(f"{root}: refusing to overwrite a non-empty folder that is not a capture")
+            raise CaptureError(f"write_capture: images[{index}] has shape {np.shape(image)}, its camera "
+                               f"needs ({camera.height}, {camera.width}, 3)")
+    check_destination(root, overwrite=overwrite)
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
     try:
-        _write_capture_files(staging, mesh=mesh, material=material, cameras=cameras, images=images, masks=masks,
-                             rig=_rig_spec_json(rig_kinds, initial_rig, ambient, area_samples), sensor=sensor,
+        _write_capture_files(staging, mesh=mesh, material=material, cameras=cameras, images=images,
+                             masks=masks,
+                             rig=_rig_spec_json(specs, ambient, initial_ambient), sensor=sensor,
                              noise=noise, texture=texture,
                              fit={"shininess": bool(fit_shininess), "ks": bool(fit_ks),
                                   "albedo_scale": bool(fit_albedo_scale)},
@@ -1163,8 +1242,9 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
     return root
 
 
-def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise, texture, fit,
-                         shading, specular_model, cameras_format, mesh_file, name, truth, suffix) -> None:
+def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
+                         texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
+                         suffix) -> None:
     import trimesh
 
     mesh_path, _ = _inside(_Node(mesh_file, "mesh", "write_capture"), root)
@@ -1194,7 +1274,7 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
     if any(mask is not None for mask in masks):
         (root / "masks").mkdir()
     entries, frames = [], []
-    for index, (camera, image, mask) in enumerate(zip(cameras, images, masks)):
+    for index, (camera, image, mask) in enumerate(zip(cameras, images, masks, strict=True)):
         file = f"images/view_{index:03d}{suffix}"
         write_image(root / file, image, bit_depth=noise.bit_depth)
         entry: dict[str, Any] = {"file": file}
@@ -1213,7 +1293,8 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
         entries.append(entry)
         K = np.asarray(camera.K, np.float64)
         if K[0, 1] != 0 and cameras_format == "transforms":
-            raise CaptureError(f"write_capture: cameras[{index}] has skew, which transforms.json cannot express")
+            raise CaptureError(
+                f"write_capture: cameras[{index}] has skew, which transforms.json cannot express")
         frame.update({"fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": int(camera.width),
                       "h": int(camera.height), "transform_matrix": camera_to_opengl(camera).tolist()})
         frames.append(frame)
