@@ -65,8 +65,6 @@ from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np, srgb_to_linea
 FORMAT_VERSION = 1
 SCENE_FILE = "scene.json"
 TRUTH_FILE = "truth.json"
-FLOAT_IMAGE_SUFFIXES = (".exr", ".tif", ".tiff", ".pfm")
-INTEGER_IMAGE_SUFFIXES = (".png",)
 _SHADING_MODES = ("pixel", "vertex")
 _SPECULAR_MODELS = ("phong", "blinn")
 _COLOR_SPACES = ("srgb", "linear")
