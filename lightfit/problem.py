@@ -89,6 +89,10 @@ class Problem(eqx.Module):
     def with_weights(self, weights: Float[Array, "P 3"]) -> Problem:
         return eqx.tree_at(lambda p: p.weights, self, weights)
 
+    def with_observed(self, observed: Float[Array, "P 3"]) -> Problem:
+        """The same pixels with other observations (e.g. another noise draw)."""
+        return eqx.tree_at(lambda p: p.observed, self, observed)
+
 
 @dataclasses.dataclass(frozen=True)
 class PixelLayout:
