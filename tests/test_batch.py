@@ -1,0 +1,144 @@
+"""Batch fitting: vmapped groups equal single fits, failures stay per member, sharding changes nothing.
+
+Photos: a 48^2 sphere under one directional light + ambient + Phong (n = 32), Gaussian read noise of 1% of
+the peak, float, noise model known.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+import lightfit as lf
+from lightfit.batch import fit_batch, pad_pixels, padded_size
+from lightfit.fit import FitOptions, prepare
+
+ROOT = Path(__file__).resolve().parents[1]
+MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
+
+
+@pytest.fixture(scope="module")
+def problems():
+    mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
+    effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
+    rng = np.random.default_rng(0)
+    out, truths = [], []
+    for index in range(6):
+        size = 48 if index % 2 == 0 else 40  # two pixel buckets -> two groups
+        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=size, height=size, fov_y_degrees=45)
+        direction = rng.normal(size=3)
+        direction[2] = abs(direction[2]) + 1.0
+        direction /= np.linalg.norm(direction)
+        rig = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
+        clean = np.asarray(lf.render(lf.Scene(mesh, MATERIAL, rig=rig), cam))
+        sigma = 0.01 * float(clean.max())
+        photo = np.clip(clean + rng.normal(0.0, sigma, clean.shape), 0.0, 1.0).astype(np.float32)
+        noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
+        problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(cam, photo)], effects, lf.Sensor(), noise)
+        out.append(problem)
+        truths.append(direction)
+    return out, free, truths
+
+
+def test_batch_equals_single_fits(problems):
+    """Each member of a batch (two groups, padded to 1024-pixel buckets) matches its own single fit."""
+    batch, free, truths = problems
+    results, stats = fit_batch(batch, free)
+    assert stats.groups == 2 and stats.members == len(batch)
+    assert 0.0 <= stats.padding_fraction < 0.5
+    for problem, result, truth in zip(batch, results, truths):
+        single = lf.fit_problem(problem, free, options=FitOptions(n_starts=1))
+        assert result.success and single.success
+        np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),
+                                   np.asarray(single.rig.lights[0].direction), atol=1e-4)
+        np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
+        assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
+        error = np.degrees(np.arccos(np.clip(np.asarray(result.rig.lights[0].direction) @ truth, -1, 1)))
+        assert error < 4 * result.direction_std_deg[0]
+
+
+def test_padding_pixels_carry_no_weight(problems):
+    """Padded pixels change neither the residual norm nor the shape of the data that counts."""
+    batch, free, _ = problems
+    problem = batch[0]
+    padded = pad_pixels(problem, padded_size(problem.num_pixels))
+    assert padded.num_pixels % 1024 == 0 and padded.num_pixels >= problem.num_pixels
+    assert float(padded.weights[problem.num_pixels:].sum()) == 0.0
+
+
+def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
+    """In a batch of captures, one whose photo is corrupt (NaN) reports an error in its place; the others fit."""
+    from data_synth.suite import get_spec, write_spec
+
+    from lightfit.capture import read_capture
+
+    spec = get_spec("easy_sphere").replace(size=48)
+    paths = []
+    for index in range(3):
+        folder = tmp_path / f"capture{index}"
+        write_spec(spec.replace(seed=index), folder)
+        paths.append(folder)
+    captures = [read_capture(path) for path in paths]
+    bad = captures[1]
+    view = bad.views[0]
+    pixels = view.pixels.copy()
+    pixels[20:28, 20:28] = np.nan
+    import dataclasses
+
+    captures[1] = dataclasses.replace(bad, views=(dataclasses.replace(view, pixels=pixels),))
+    outcomes = lf.fit_captures(captures)
+    assert isinstance(outcomes[1], ValueError) and "NaN" in str(outcomes[1])
+    assert all(isinstance(outcomes[i], lf.FitResult) and outcomes[i].success for i in (0, 2))
+
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np, trimesh, jax
+    import lightfit as lf
+    from lightfit.batch import fit_batch
+    from lightfit.fit import prepare
+    assert len(jax.devices()) == 4, jax.devices()
+    material = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
+    mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
+    effects, free, _ = prepare(mesh, material, kinds=("directional",))
+    rng = np.random.default_rng(1)
+    problems = []
+    for _ in range(6):
+        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
+        d = rng.normal(size=3); d[2] = abs(d[2]) + 1.0; d /= np.linalg.norm(d)
+        rig = lf.LightRig([lf.DirectionalLight(d, 0.8)], lf.AmbientLight(0.05))
+        clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=rig), cam))
+        photo = np.clip(clean + rng.normal(0, 0.01, clean.shape), 0, 1).astype(np.float32)
+        noise = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
+        problems.append(lf.build_problem(mesh, material, [lf.Observation(cam, photo)], effects, lf.Sensor(), noise)[0])
+    out = {}
+    for label, devices in (("sharded", jax.devices()), ("single", jax.devices()[:1])):
+        results, stats = fit_batch(problems, free, devices=devices)
+        out[label] = {"values": [r.values.tolist() for r in results], "devices": stats.devices,
+                      "status": [r.status for r in results]}
+    json.dump(out, sys.stdout)
+""")
+
+
+def test_sharded_batch_equals_single_device():
+    """With 4 forced host devices the batch axis is sharded (6 members padded to 8) and gives the same
+    results as one device."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
+                               timeout=600)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    import json
+
+    out = json.loads(completed.stdout)
+    assert out["sharded"]["devices"] == 4 and out["single"]["devices"] == 1
+    assert out["sharded"]["status"] == ["converged"] * 6
+    np.testing.assert_allclose(np.asarray(out["sharded"]["values"]), np.asarray(out["single"]["values"]),
+                               rtol=1e-5, atol=1e-6)
