@@ -3,7 +3,7 @@
 A capture folder holds everything a fit needs about one object: its mesh, its known material, the light rig to
 fit (kinds and counts, optional initial guesses), the sensor (color space, bit depth, exposure, optional noise
 calibration) and its photographs with their cameras. The format is described field by field in
-``data_synth/FORMAT.md``; in short::
+"The capture folder" in README.md; in short::
 
     capture/
       scene.json          the description (required)
@@ -965,7 +965,7 @@ def _read_views_from_transforms(node: _Node, root: Path, noise: NoiseModel) -> l
 
 
 def read_capture(path: str | os.PathLike) -> Capture:
-    """Read and validate a capture folder (see the module docstring and ``data_synth/FORMAT.md``).
+    """Read and validate a capture folder (see the module docstring and README.md).
 
     Raises:
         CaptureError: for every problem, naming the file and the JSON field.
