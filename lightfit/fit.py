@@ -114,15 +114,35 @@ class FitOptions:
 
 # The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
 # optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
-# first steps are Gauss-Newton-like instead of a slow crawl. It changes neither the minimizer nor the
-# tolerances' meaning (the cost criterion is relative).
+# first steps are Gauss-Newton-like instead of a slow crawl. It does not move the minimizer; the residual-change
+# test then reads atol / 100 in whitened units (the parameter-step test is unchanged).
 _DAMPING_HEADROOM = 100.0
 
 
 def _solver_residuals(options: FitOptions):
-    if options.solver == "bfgs":  # a line search on the cost: keep it O(ndata), not 1e4 times that
-        return residuals
-    return lambda theta, args: _DAMPING_HEADROOM * residuals(theta, args)
+    """The residual function handed to optimistix, ``(theta, args) -> (3 P,)``.
+
+    Its JVP materializes the Jacobian once with ``jacfwd`` (p tangents in one vmapped pass) and applies it as
+    a matrix. optimistix linearizes the residual and lineax then applies the linearization (and its transpose)
+    to every basis vector to form ``J^T J``; with the Jacobian as a matrix those are small matmuls instead of
+    ``2 p`` passes through the shader. Derivatives are taken with respect to ``theta`` only: the problem and
+    the anchor are constants of a solve.
+    """
+    scale = 1.0 if options.solver == "bfgs" else _DAMPING_HEADROOM  # BFGS line-searches the cost: keep it O(N)
+
+    @jax.custom_jvp
+    def solver_residuals(theta, args):
+        return scale * residuals(theta, args)
+
+    @solver_residuals.defjvp
+    def _jvp(primals, tangents):
+        theta, args = primals
+        theta_dot = tangents[0]
+        value = solver_residuals(theta, args)
+        jacobian = jax.jacfwd(residuals)(theta, args)
+        return value, scale * (jacobian @ theta_dot)
+
+    return solver_residuals
 
 
 def _solve_one(problem: Problem, param: Parameterization, options: FitOptions):
