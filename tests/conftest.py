@@ -7,8 +7,8 @@ factories, so a test table can ask for the sizes it needs::
         mesh = icosphere(subdivisions=4, radius=0.8)
         camera = look_at((0, 0, 3), width=48, height=32)
 
-The library never changes ``jax.config``; a test that needs float64 takes the ``x64`` fixture, which enables it
-for that test only and restores it afterwards (arrays built inside the test are then float64).
+The library never changes ``jax.config``; a test that needs float64 takes the ``x64`` fixture, which enables
+it for that test only and restores it afterwards (arrays built inside the test are then float64).
 """
 
 from __future__ import annotations
@@ -23,8 +23,13 @@ from hypothesis import HealthCheck, settings
 import lightfit as lf
 
 # Hypothesis: reproducible (derandomized), bounded, no per-example deadline (the first example compiles).
-settings.register_profile("lightfit", derandomize=True, max_examples=40, deadline=None,
-                          suppress_health_check=[HealthCheck.function_scoped_fixture])
+settings.register_profile(
+    "lightfit",
+    derandomize=True,
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 settings.load_profile("lightfit")
 
 
@@ -49,8 +54,9 @@ def _icosphere_arrays(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(sphere.vertices, dtype=np.float64), np.asarray(sphere.faces, dtype=np.int64)
 
 
-def make_icosphere(subdivisions: int = 4, radius: float = 1.0, center=(0.0, 0.0, 0.0),
-                   vertex_colors=None) -> lf.Mesh:
+def make_icosphere(
+    subdivisions: int = 4, radius: float = 1.0, center=(0.0, 0.0, 0.0), vertex_colors=None
+) -> lf.Mesh:
     """A trimesh icosphere (``20 * 4**subdivisions`` faces) as a `lightfit.Mesh`; exact unit normals."""
     unit, faces = _icosphere_arrays(subdivisions)
     vertices = radius * unit + np.asarray(center, dtype=np.float64)
@@ -80,7 +86,7 @@ def quad():
 
 @pytest.fixture(scope="session")
 def look_at():
-    """Factory: `lightfit.Camera.look_at` with small defaults (48 x 40 px, 40 degrees vertical field of view)."""
+    """Factory: `lightfit.Camera.look_at` with small defaults: 48 x 40 px, 40 degree vertical view angle."""
 
     def make(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), *, width=48, height=40, fov_y_degrees=40.0):
         return lf.Camera.look_at(eye, target, up, width=width, height=height, fov_y_degrees=fov_y_degrees)
@@ -98,8 +104,10 @@ def assert_close(actual, expected, *, rtol: float, atol: float, where=None, what
     expected = np.asarray(expected, dtype=np.float64)
     actual, expected = np.broadcast_arrays(actual, expected)
     if where is not None:
-        where = np.broadcast_to(np.asarray(where, dtype=bool).reshape(
-            np.shape(where) + (1,) * (actual.ndim - np.ndim(where))), actual.shape)
+        where = np.broadcast_to(
+            np.asarray(where, dtype=bool).reshape(np.shape(where) + (1,) * (actual.ndim - np.ndim(where))),
+            actual.shape,
+        )
         actual, expected = actual[where], expected[where]
     assert actual.size > 0, f"{what}: nothing to compare"
     assert np.all(np.isfinite(actual)), f"{what}: {np.count_nonzero(~np.isfinite(actual))} non-finite values"
@@ -109,7 +117,8 @@ def assert_close(actual, expected, *, rtol: float, atol: float, where=None, what
     assert excess.flat[worst] <= 0, (
         f"{what}: {np.count_nonzero(excess > 0)}/{excess.size} elements out of tolerance (rtol={rtol}, "
         f"atol={atol}); worst: actual {actual.flat[worst]:.9g} vs expected {expected.flat[worst]:.9g} "
-        f"(|error| {error.flat[worst]:.3g}); max |error| {error.max():.3g}")
+        f"(|error| {error.flat[worst]:.3g}); max |error| {error.max():.3g}"
+    )
 
 
 @pytest.fixture(name="assert_close", scope="session")
@@ -120,8 +129,11 @@ def assert_close_fixture():
 
 def all_finite(tree) -> bool:
     """True when every floating-point leaf of a pytree is finite."""
-    return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree_util.tree_leaves(tree)
-               if np.issubdtype(np.asarray(leaf).dtype, np.floating))
+    return all(
+        bool(np.all(np.isfinite(np.asarray(leaf))))
+        for leaf in jax.tree_util.tree_leaves(tree)
+        if np.issubdtype(np.asarray(leaf).dtype, np.floating)
+    )
 
 
 @pytest.fixture(name="all_finite", scope="session")

@@ -72,8 +72,21 @@ def _reflectance(normal, to_light, view_dir, kd_albedo, ks, shininess, model, sp
     return out
 
 
-def phong(position, normal, view_dir, albedo, *, ka, kd, ks, shininess, ambient, lights,
-          model: str = "phong", specular: bool = True) -> np.ndarray:
+def phong(
+    position,
+    normal,
+    view_dir,
+    albedo,
+    *,
+    ka,
+    kd,
+    ks,
+    shininess,
+    ambient,
+    lights,
+    model: str = "phong",
+    specular: bool = True,
+) -> np.ndarray:
     """Outgoing radiance ``(..., 3)`` at points ``(..., 3)``; ``lights`` are lightfit light objects."""
     position, normal, view_dir, albedo = (_np(a) for a in (position, normal, view_dir, albedo))
     ka, kd, ks, ambient = (_rgb(c) for c in (ka, kd, ks, ambient))
@@ -84,15 +97,17 @@ def phong(position, normal, view_dir, albedo, *, ka, kd, ks, shininess, ambient,
         intensity = _rgb(light.intensity)
         if light.kind == "directional":
             to_light = np.broadcast_to(_unit(_np(light.direction)), position.shape)
-            radiance = radiance + intensity * _reflectance(normal, to_light, view_dir, kd_albedo, ks, shininess,
-                                                           model, specular)
+            radiance = radiance + intensity * _reflectance(
+                normal, to_light, view_dir, kd_albedo, ks, shininess, model, specular
+            )
         elif light.kind == "point":
             offset = _np(light.position) - position
             d = np.linalg.norm(offset, axis=-1)
             c, lin, q = _np(light.attenuation)
             att = 1.0 / (c + lin * d + q * d * d)
             radiance = radiance + intensity * att[..., None] * _reflectance(
-                normal, _unit(offset), view_dir, kd_albedo, ks, shininess, model, specular)
+                normal, _unit(offset), view_dir, kd_albedo, ks, shininess, model, specular
+            )
         elif light.kind == "area":
             points, cell_area = area_samples(light.center, light.normal, light.size, light.samples_per_side)
             emitter = _unit(_np(light.normal))
@@ -102,8 +117,9 @@ def phong(position, normal, view_dir, albedo, *, ka, kd, ks, shininess, ambient,
                 to_light = _unit(offset)
                 cos_emit = np.maximum(-np.sum(to_light * emitter, axis=-1), 0.0)
                 weight = cell_area * cos_emit / np.sum(offset * offset, axis=-1)
-                total = total + weight[..., None] * _reflectance(normal, to_light, view_dir, kd_albedo, ks,
-                                                                 shininess, model, specular)
+                total = total + weight[..., None] * _reflectance(
+                    normal, to_light, view_dir, kd_albedo, ks, shininess, model, specular
+                )
             radiance = radiance + intensity * total
         else:
             raise ValueError(f"unknown light kind {light.kind!r}")
@@ -130,10 +146,10 @@ def sensor(radiance, *, exposure: float = 1.0, srgb: bool = False) -> np.ndarray
 
 
 def camera_rays(camera) -> tuple[np.ndarray, np.ndarray]:
-    """Camera center ``(3,)`` and world-space ray directions ``(H, W, 3)`` through pixel centers, scaled so that
-    their camera-space ``z`` is 1 (a ray parameter is then the camera-space depth)."""
+    """Camera center ``(3,)`` and world-space ray directions ``(H, W, 3)`` through pixel centers, scaled so
+    that their camera-space ``z`` is 1 (a ray parameter is then the camera-space depth)."""
     K, R, t = _np(camera.K), _np(camera.R), _np(camera.t)
-    rows, cols = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
+    rows, cols = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
     pixels = np.stack([cols, rows, np.ones_like(cols)], axis=-1)
     cam_dirs = pixels @ np.linalg.inv(K).T
     return -R.T @ t, cam_dirs @ R  # world = R^T cam
@@ -146,7 +162,7 @@ def ray_sphere(camera, center, radius: float) -> dict[str, np.ndarray]:
     oc = origin - _np(center)
     a = np.sum(dirs * dirs, -1)
     b = np.sum(dirs * oc, -1)
-    c = np.sum(oc * oc) - radius ** 2
+    c = np.sum(oc * oc) - radius**2
     disc = b * b - a * c
     mask = disc >= 0
     s = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
@@ -154,8 +170,13 @@ def ray_sphere(camera, center, radius: float) -> dict[str, np.ndarray]:
     position = origin + s[..., None] * dirs
     normal = (position - _np(center)) / radius
     closest = np.linalg.norm(oc - (b / a)[..., None] * dirs, axis=-1)
-    return {"mask": mask, "depth": np.where(mask, s, 0.0), "position": position, "normal": normal,
-            "miss_distance": closest}
+    return {
+        "mask": mask,
+        "depth": np.where(mask, s, 0.0),
+        "position": position,
+        "normal": normal,
+        "miss_distance": closest,
+    }
 
 
 def ray_plane(camera, point, normal, *, near: float = 0.0) -> dict[str, np.ndarray]:
@@ -166,4 +187,8 @@ def ray_plane(camera, point, normal, *, near: float = 0.0) -> dict[str, np.ndarr
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(denom != 0, (_np(point) - origin) @ normal / denom, -np.inf)
     hit = s > near
-    return {"hit": hit, "depth": np.where(hit, s, 0.0), "position": origin + np.where(hit, s, 0.0)[..., None] * dirs}
+    return {
+        "hit": hit,
+        "depth": np.where(hit, s, 0.0),
+        "position": origin + np.where(hit, s, 0.0)[..., None] * dirs,
+    }

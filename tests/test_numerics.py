@@ -24,10 +24,13 @@ grad_divide = jax.jit(jax.grad(safe_divide, argnums=(0, 1)))
 
 finite_floats = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, width=32)
 vectors = st.lists(finite_floats, min_size=3, max_size=3).map(lambda v: np.asarray(v, dtype=np.float32))
-tiny_vectors = st.lists(st.floats(-2.0 ** -53, 2.0 ** -53, width=32), min_size=3, max_size=3).map(
-    lambda v: np.asarray(v, dtype=np.float32))
+tiny_vectors = st.lists(st.floats(-(2.0**-53), 2.0**-53, width=32), min_size=3, max_size=3).map(
+    lambda v: np.asarray(v, dtype=np.float32)
+)
 cosines = st.floats(min_value=-1.0, max_value=1.0, width=32)
-exponents = st.one_of(st.sampled_from([1.0, 2.0, 1e2, 1e3, 1e4]), st.floats(min_value=1.0, max_value=1e4, width=32))
+exponents = st.one_of(
+    st.sampled_from([1.0, 2.0, 1e2, 1e3, 1e4]), st.floats(min_value=1.0, max_value=1e4, width=32)
+)
 
 
 def _finite(*arrays) -> bool:
@@ -51,8 +54,11 @@ ZERO_CASES = [
 ]
 
 
-@pytest.mark.parametrize("name, args, value, gradient", ZERO_CASES,
-                         ids=[f"{c[0]}{c[1] if isinstance(c[1], tuple) else '(0)'}" for c in ZERO_CASES])
+@pytest.mark.parametrize(
+    "name, args, value, gradient",
+    ZERO_CASES,
+    ids=[f"{c[0]}{c[1] if isinstance(c[1], tuple) else '(0)'}" for c in ZERO_CASES],
+)
 def test_values_and_gradients_at_special_points(name, args, value, gradient):
     if name == "safe_norm":
         got, grad = norm(jnp.asarray(args, jnp.float32)), grad_norm(jnp.asarray(args, jnp.float32))
@@ -63,18 +69,20 @@ def test_values_and_gradients_at_special_points(name, args, value, gradient):
         x = tuple(jnp.float32(a) for a in args)
         got, grad = fn(*x), grad_fn(*x)
     np.testing.assert_allclose(np.asarray(got), value, rtol=1e-6, atol=0)
-    for g, expected in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(gradient)):
+    for g, expected in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(gradient), strict=True):
         np.testing.assert_allclose(np.asarray(g), expected, rtol=1e-6, atol=0)
 
 
 def test_small_helpers():
     np.testing.assert_array_equal(np.asarray(clamp01(jnp.array([-1.0, 0.25, 2.0]))), [0.0, 0.25, 1.0])
     np.testing.assert_array_equal(np.asarray(positive_part(jnp.array([-1.0, 0.0, 2.0]))), [0.0, 0.0, 2.0])
-    np.testing.assert_allclose(np.asarray(dot(jnp.ones((4, 3)), jnp.array([1.0, 2.0, 3.0]))), np.full(4, 6.0),
-                               rtol=0, atol=0)
+    np.testing.assert_allclose(
+        np.asarray(dot(jnp.ones((4, 3)), jnp.array([1.0, 2.0, 3.0]))), np.full(4, 6.0), rtol=0, atol=0
+    )
 
 
 # -------------------------------------------------------------------------------------- properties
+
 
 @given(vectors)
 def test_safe_norm_matches_numpy_with_finite_gradient(v):
@@ -114,11 +122,11 @@ def test_safe_pow_matches_numpy_with_finite_gradients(x, n):
         assert dx == 0 and dn == 0
 
 
-@given(st.floats(0.0, 1.0 + 2.0 ** -20, width=32), st.floats(1.0, 1e4, width=32))
+@given(st.floats(0.0, 1.0 + 2.0**-20, width=32), st.floats(1.0, 1e4, width=32))
 def test_safe_pow_at_float32_cosines_slightly_above_one(x, n):
     """Dot products of unit vectors can exceed 1 by an ulp or two; the lobe must stay finite and ~1 there."""
     value = float(power(np.float32(x), np.float32(n)))
-    assert np.isfinite(value) and value <= np.exp(float(n) * 2.0 ** -20 * 1.01)
+    assert np.isfinite(value) and value <= np.exp(float(n) * 2.0**-20 * 1.01)
 
 
 @given(finite_floats, st.one_of(st.just(0.0), finite_floats.filter(lambda d: abs(d) > 1e-3)))
@@ -136,5 +144,6 @@ def test_safe_pow_gradients_finite_in_float64_at_extremes(x64):
     for n in (1.0, 1e4):
         grads = jax.vmap(jax.grad(lf.safe_pow, argnums=(0, 1)), in_axes=(0, None))(x, jnp.float64(n))
         assert _finite(*grads) and _finite(lf.safe_pow(x, n))
-    np.testing.assert_allclose(np.asarray(lf.safe_pow(x, 1e4))[4:], [0.5 ** 1e4, (1 - 1e-12) ** 1e4, 1.0],
-                               rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(
+        np.asarray(lf.safe_pow(x, 1e4))[4:], [0.5**1e4, (1 - 1e-12) ** 1e4, 1.0], rtol=1e-12, atol=1e-300
+    )

@@ -25,9 +25,9 @@ def interior(mask: np.ndarray, pixels: int = 2) -> np.ndarray:
 # ----------------------------------------------------------------------------------- sphere vs. analytic
 
 # Tolerances from the chord error of the icosphere: its faces lie inside the sphere by at most the sagitta
-# r (1 - cos(theta)), theta the angular circumradius of a face (~1.3 deg at subdivision 4, ~0.65 at 5); along a
-# ray the depth error grows toward the silhouette, hence the margin. Interpolated unit normals are within a
-# fraction of theta of the true normal.
+# r (1 - cos(theta)), theta the angular circumradius of a face (~1.3 deg at subdivision 4, ~0.65 at 5);
+# along a ray the depth error grows toward the silhouette, hence the margin. Interpolated unit normals are
+# within a fraction of theta of the true normal.
 SPHERE_CASES = [
     # id, subdivisions, radius, center, eye, width, height, depth_atol (x radius), normal_deg
     ("front-sub4", 4, 1.0, (0.0, 0.0, 0.0), (0.0, 0.0, 3.0), 64, 48, 4e-3, 0.3),
@@ -53,12 +53,20 @@ def test_sphere_matches_ray_sphere_intersection(case, icosphere, assert_close):
 
     inside = interior(expected, 2) & mask
     assert_close(gbuffer.depth, exact["depth"], rtol=0, atol=depth_atol * radius, where=inside, what="depth")
-    assert_close(gbuffer.surface.position, exact["position"], rtol=0, atol=1.2 * depth_atol * radius,
-                 where=inside, what="position")
+    assert_close(
+        gbuffer.surface.position,
+        exact["position"],
+        rtol=0,
+        atol=1.2 * depth_atol * radius,
+        where=inside,
+        what="position",
+    )
     normal = np.asarray(gbuffer.surface.normal)
     assert_close(np.linalg.norm(normal, axis=-1), 1.0, rtol=0, atol=1e-6, where=mask, what="|normal|")
     cosine = np.clip(np.sum(normal * exact["normal"], axis=-1), -1, 1)
-    assert_close(np.degrees(np.arccos(cosine)), 0.0, rtol=0, atol=normal_deg, where=inside, what="normal angle")
+    assert_close(
+        np.degrees(np.arccos(cosine)), 0.0, rtol=0, atol=normal_deg, where=inside, what="normal angle"
+    )
     view = ref._unit(np.asarray(camera.center) - exact["position"])
     assert_close(gbuffer.surface.view_dir, view, rtol=0, atol=1e-5, where=inside, what="view_dir")
     assert np.all(np.asarray(gbuffer.front_facing) == mask), "a closed sphere shows only front faces"
@@ -69,8 +77,8 @@ def test_sphere_matches_ray_sphere_intersection(case, icosphere, assert_close):
 
 
 def test_image_axes_follow_opencv(quad, assert_close):
-    """A square in the world's upper-left (x < 0, y > 0) seen from +z with up = +y lands in the image's top-left:
-    columns grow with x, rows grow downward; a non-square image keeps width and height apart."""
+    """A square in the world's upper-left (x < 0, y > 0) seen from +z with up = +y lands in the image's
+    top-left: columns grow with x, rows grow downward; a non-square image keeps width and height apart."""
     corners = [(-0.9, 0.1, 0.0), (-0.1, 0.1, 0.0), (-0.1, 0.9, 0.0), (-0.9, 0.9, 0.0)]
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=48, height=40)
     gbuffer = lf.rasterize(quad(corners), camera)
@@ -93,11 +101,27 @@ NEAR_CASES = [
     # id, corners (CCW from the front), eye, target, near
     ("ground-extends-behind", [(-L, 0, -L), (-L, 0, L), (L, 0, L), (L, 0, -L)], (0, 0.5, 0), (0, 0, 4), 1e-3),
     ("ground-near-clipped", [(-L, 0, -L), (-L, 0, L), (L, 0, L), (L, 0, -L)], (0, 0.5, 0), (0, 0, 4), 2.0),
-    ("wall-beside-camera", [(0.3, -L, -L), (0.3, -L, L), (0.3, L, L), (0.3, L, -L)], (0, 0, 0), (0, 0, 1), 1e-3),
-    ("tilted-through-view", [(-L, -L, -L + 1), (L, -L, -L + 1), (L, L, L + 1), (-L, L, L + 1)], (0, 0, 0),
-     (0.2, 0.1, 1), 1e-3),
-    ("camera-just-above", [(-L, 0, -L), (-L, 0, L), (L, 0, L), (L, 0, -L)], (0.1, 0.02, 0.3), (0.1, -1, 0.5),
-     1e-3),
+    (
+        "wall-beside-camera",
+        [(0.3, -L, -L), (0.3, -L, L), (0.3, L, L), (0.3, L, -L)],
+        (0, 0, 0),
+        (0, 0, 1),
+        1e-3,
+    ),
+    (
+        "tilted-through-view",
+        [(-L, -L, -L + 1), (L, -L, -L + 1), (L, L, L + 1), (-L, L, L + 1)],
+        (0, 0, 0),
+        (0.2, 0.1, 1),
+        1e-3,
+    ),
+    (
+        "camera-just-above",
+        [(-L, 0, -L), (-L, 0, L), (L, 0, L), (L, 0, -L)],
+        (0.1, 0.02, 0.3),
+        (0.1, -1, 0.5),
+        1e-3,
+    ),
 ]
 
 
@@ -118,7 +142,7 @@ def _inside_convex_polygon(points, corners, normal):
 @pytest.mark.parametrize("case", NEAR_CASES, ids=[c[0] for c in NEAR_CASES])
 def test_quad_crossing_near_plane_matches_ray_plane(case, quad, assert_close):
     """No wrapped triangles: coverage equals the analytic ray-plane hit in front of the near plane and inside
-    the quad, except on the one-pixel band around the coverage boundary; depth matches where it is not huge."""
+    the quad, except on the one-pixel band around the coverage boundary; depth matches where not huge."""
     _, corners, eye, target, near = case
     corners, normal = _plane_of(corners)
     camera = lf.Camera.look_at(eye, target, width=64, height=48, fov_y_degrees=60.0)
@@ -142,8 +166,9 @@ def test_triangles_behind_camera_are_not_drawn(quad):
     front = [(-0.2, -0.2, 2), (0.2, -0.2, 2), (0.2, 0.2, 2), (-0.2, 0.2, 2)]
     only_behind = lf.rasterize(quad(behind), camera)
     assert not np.any(np.asarray(only_behind.mask))
-    both = lf.Mesh.from_arrays(np.array(behind + front, dtype=float), np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6],
-                                                                                [4, 6, 7]]))
+    both = lf.Mesh.from_arrays(
+        np.array(behind + front, dtype=float), np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    )
     gbuffer = lf.rasterize(both, camera)
     ids = np.asarray(gbuffer.triangle_id)[np.asarray(gbuffer.mask)]
     assert ids.size > 10 and set(np.unique(ids)) <= {2, 3}
@@ -166,8 +191,9 @@ def test_backface_culling(case, quad):
     corners = [(-0.5, -0.5, 0.0), (0.5, -0.5, 0.0), (0.5, 0.5, 0.0), (-0.5, 0.5, 0.0)]  # CCW seen from +z
     if winding == "cw":
         corners = corners[::-1]
-    gbuffer = lf.rasterize(quad(corners), lf.Camera.look_at((0.0, 0.0, 2.0), width=48, height=40),
-                           cull_backfaces=cull)
+    gbuffer = lf.rasterize(
+        quad(corners), lf.Camera.look_at((0.0, 0.0, 2.0), width=48, height=40), cull_backfaces=cull
+    )
     mask = np.asarray(gbuffer.mask)
     assert mask.any() == drawn
     if drawn:
@@ -187,11 +213,12 @@ def test_culling_does_not_change_a_closed_mesh(icosphere):
 
 # -------------------------------------------------------------------------------- off screen and empty
 
+
 def _projected_triangle_coverage(camera, triangle):
     """Pixel centers strictly inside the projected triangle, and those within 1e-3 px of an edge."""
     uv, _ = camera.project(np.asarray(triangle, dtype=np.float32))
     uv = np.asarray(uv, dtype=np.float64)
-    rows, cols = np.mgrid[0:camera.height, 0:camera.width]
+    rows, cols = np.mgrid[0 : camera.height, 0 : camera.width]
     p = np.stack([cols, rows], -1).astype(np.float64)
     edge_values = []
     for i in range(3):
@@ -205,12 +232,16 @@ def _projected_triangle_coverage(camera, triangle):
     return inside, ambiguous
 
 
-@pytest.mark.parametrize("triangle, expect_pixels", [
-    ([(-5, -0.5, 0), (-4, -0.5, 0), (-4.5, 0.5, 0)], False),       # fully left of the view
-    ([(0.5, 6, 0), (1.5, 6, 0), (1, 7, 0)], False),                 # fully above
-    ([(-3, -0.6, 0), (0.4, -0.3, 0), (-0.2, 0.7, 0)], True),        # crosses the left border
-    ([(0.2, -4, 0), (4, 3.5, 0), (-0.5, 0.3, 0)], True),            # crosses two borders
-], ids=["left", "above", "left-border", "two-borders"])
+@pytest.mark.parametrize(
+    "triangle, expect_pixels",
+    [
+        ([(-5, -0.5, 0), (-4, -0.5, 0), (-4.5, 0.5, 0)], False),  # fully left of the view
+        ([(0.5, 6, 0), (1.5, 6, 0), (1, 7, 0)], False),  # fully above
+        ([(-3, -0.6, 0), (0.4, -0.3, 0), (-0.2, 0.7, 0)], True),  # crosses the left border
+        ([(0.2, -4, 0), (4, 3.5, 0), (-0.5, 0.3, 0)], True),  # crosses two borders
+    ],
+    ids=["left", "above", "left-border", "two-borders"],
+)
 def test_off_screen_triangles(triangle, expect_pixels, all_finite):
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=48, height=40)
     mesh = lf.Mesh.from_arrays(np.array(triangle, dtype=float), np.array([[0, 1, 2]]))
@@ -223,8 +254,8 @@ def test_off_screen_triangles(triangle, expect_pixels, all_finite):
 
 
 EMPTY_VIEWS = [
-    ("behind-camera", (0.0, 0.0, 3.0), (0.0, 0.0, 6.0)),   # looking away from the sphere
-    ("beside-frustum", (0.0, 0.0, 3.0), (4.0, 0.0, 3.0)),   # looking sideways, sphere out of the 40 deg cone
+    ("behind-camera", (0.0, 0.0, 3.0), (0.0, 0.0, 6.0)),  # looking away from the sphere
+    ("beside-frustum", (0.0, 0.0, 3.0), (4.0, 0.0, 3.0)),  # looking sideways, sphere out of the 40 deg cone
     ("far-off-axis", (30.0, 30.0, 30.0), (60.0, 30.0, 30.0)),
 ]
 
@@ -237,11 +268,19 @@ def test_empty_view_is_background_without_nan(eye, target, icosphere, all_finite
     assert not np.any(np.asarray(gbuffer.mask))
     assert all_finite(gbuffer)
     assert np.all(np.asarray(gbuffer.triangle_id) == -1)
-    scene = lf.Scene(mesh, lf.Material(ks=0.5, shininess=20.0),
-                     [lf.DirectionalLight(direction=(0, 0, 1)), lf.PointLight(position=(1, 1, 1)),
-                      lf.AreaLight(center=(0, 2, 0), normal=(0, -1, 0), samples_per_side=2)], lf.AmbientLight(0.3))
-    image = np.asarray(lf.render_gbuffer(gbuffer, scene.rig, scene.material, lf.Sensor(srgb=True),
-                                         lf.Effects.of(scene)))
+    scene = lf.Scene(
+        mesh,
+        lf.Material(ks=0.5, shininess=20.0),
+        [
+            lf.DirectionalLight(direction=(0, 0, 1)),
+            lf.PointLight(position=(1, 1, 1)),
+            lf.AreaLight(center=(0, 2, 0), normal=(0, -1, 0), samples_per_side=2),
+        ],
+        lf.AmbientLight(0.3),
+    )
+    image = np.asarray(
+        lf.render_gbuffer(gbuffer, scene.rig, scene.material, lf.Sensor(srgb=True), lf.Effects.of(scene))
+    )
     assert np.all(image == 0) and image.shape == (40, 48, 3)
     radiance = np.asarray(shade(gbuffer, scene.rig, scene.material, lf.Effects.of(scene, shading="vertex")))
     assert np.all(radiance == 0)
@@ -251,22 +290,34 @@ def test_empty_view_is_background_without_nan(eye, target, icosphere, all_finite
 
 # ----------------------------------------------------------------------------------- tiling invariance
 
-@pytest.mark.parametrize("tile_size, triangles_per_item, items_per_batch", [
-    (5, 32, 256),    # tiles that do not divide the image
-    (16, 3, 256),    # many items per tile
-    (8, 7, 4),       # many batches
-], ids=["tile5", "items3", "batch4"])
-def test_binning_parameters_do_not_change_the_result(tile_size, triangles_per_item, items_per_batch, icosphere):
+
+@pytest.mark.parametrize(
+    "tile_size, triangles_per_item, items_per_batch",
+    [
+        (5, 3, 4),  # tiles that do not divide the image, many items per tile, many batches
+        (16, 7, 256),  # big tiles split into items
+    ],
+    ids=["tile5-items3-batch4", "tile16-items7"],
+)
+def test_binning_parameters_do_not_change_the_result(
+    tile_size, triangles_per_item, items_per_batch, icosphere
+):
     mesh = icosphere(3)
     camera = lf.Camera.look_at((0.4, 0.3, 2.4), width=44, height=36)
     baseline = lf.rasterize(mesh, camera)
-    other = lf.rasterize(mesh, camera, tile_size=tile_size, triangles_per_item=triangles_per_item,
-                         items_per_batch=items_per_batch)
+    other = lf.rasterize(
+        mesh,
+        camera,
+        tile_size=tile_size,
+        triangles_per_item=triangles_per_item,
+        items_per_batch=items_per_batch,
+    )
     np.testing.assert_array_equal(np.asarray(other.triangle_id), np.asarray(baseline.triangle_id))
     np.testing.assert_allclose(np.asarray(other.depth), np.asarray(baseline.depth), rtol=0, atol=0)
 
 
 # ------------------------------------------------------------------------------------------ attributes
+
 
 def test_flat_and_smooth_normals(icosphere, assert_close):
     import trimesh
@@ -277,15 +328,26 @@ def test_flat_and_smooth_normals(icosphere, assert_close):
     flat = lf.rasterize(mesh, camera, smooth_normals=False)
     mask = np.asarray(flat.mask)
     ids = np.asarray(flat.triangle_id)
-    face_normals = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False).face_normals
-    assert_close(flat.surface.normal, face_normals[np.where(mask, ids, 0)], rtol=0, atol=1e-5, where=mask,
-                 what="flat normal")
+    face_normals = trimesh.Trimesh(
+        np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False
+    ).face_normals
+    assert_close(
+        flat.surface.normal,
+        face_normals[np.where(mask, ids, 0)],
+        rtol=0,
+        atol=1e-5,
+        where=mask,
+        what="flat normal",
+    )
     # Flat normals are constant per face; smooth ones vary inside a face and track the sphere better.
     exact = ref.ray_sphere(camera, (0, 0, 0), 1.0)
     inside = interior(exact["mask"], 2) & mask
-    angle = {name: np.degrees(np.arccos(np.clip(np.sum(np.asarray(g.surface.normal) * exact["normal"], -1),
-                                                -1, 1)))[inside]
-             for name, g in (("flat", flat), ("smooth", smooth))}
+    angle = {
+        name: np.degrees(
+            np.arccos(np.clip(np.sum(np.asarray(g.surface.normal) * exact["normal"], -1), -1, 1))
+        )[inside]
+        for name, g in (("flat", flat), ("smooth", smooth))
+    }
     assert angle["smooth"].mean() < 0.3 * angle["flat"].mean()
     assert angle["flat"].max() > 1.5  # subdivision 3: faces ~ 4 deg across
     np.testing.assert_array_equal(np.asarray(smooth.triangle_id), ids)
@@ -312,8 +374,13 @@ def test_texture_lookup_is_perspective_correct_and_v_up(eye, quad, assert_close)
     top, bottom = np.nonzero(mask.any(1))[0][[0, -1]]
     assert albedo[top][mask[top]][:, 1].mean() > albedo[bottom][mask[bottom]][:, 1].mean() + 0.5
     # The per-vertex albedo samples the texture at the vertex UVs.
-    assert_close(gbuffer.vertex_surface.albedo, expected_vertex := np.concatenate(
-        [(corners[:, :2] + 1) / 2, np.full((4, 1), 0.25)], -1), rtol=0, atol=1e-6, what="vertex albedo")
+    assert_close(
+        gbuffer.vertex_surface.albedo,
+        expected_vertex := np.concatenate([(corners[:, :2] + 1) / 2, np.full((4, 1), 0.25)], -1),
+        rtol=0,
+        atol=1e-6,
+        what="vertex albedo",
+    )
     assert expected_vertex.shape == (4, 3)
 
 
@@ -346,18 +413,27 @@ def test_barycentrics_reconstruct_position(icosphere, assert_close):
 
 # ------------------------------------------------------------------------------------ compact / concat
 
+
 @pytest.fixture(scope="module")
 def two_views(icosphere):
     mesh = icosphere(3, vertex_colors=0.5 + 0.5 * np.asarray(icosphere(3).vertex_normals))
-    cameras = [lf.Camera.look_at((0.0, 0.3, 2.6), width=48, height=40),
-               lf.Camera.look_at((2.2, 0.5, -1.0), width=48, height=40)]
+    cameras = [
+        lf.Camera.look_at((0.0, 0.3, 2.6), width=48, height=40),
+        lf.Camera.look_at((2.2, 0.5, -1.0), width=48, height=40),
+    ]
     return mesh, [lf.rasterize(mesh, c) for c in cameras]
 
 
 def _shiny_scene(mesh):
-    return lf.Scene(mesh, lf.Material(ka=0.2, kd=0.7, ks=0.4, shininess=12.0),
-                    [lf.DirectionalLight(direction=(0.3, 0.5, 1.0), intensity=(1.0, 0.9, 0.8)),
-                     lf.PointLight(position=(1.5, 1.0, 1.5), intensity=3.0)], lf.AmbientLight(0.1))
+    return lf.Scene(
+        mesh,
+        lf.Material(ka=0.2, kd=0.7, ks=0.4, shininess=12.0),
+        [
+            lf.DirectionalLight(direction=(0.3, 0.5, 1.0), intensity=(1.0, 0.9, 0.8)),
+            lf.PointLight(position=(1.5, 1.0, 1.5), intensity=3.0),
+        ],
+        lf.AmbientLight(0.1),
+    )
 
 
 def test_compact_round_trip(two_views, assert_close):
@@ -366,9 +442,22 @@ def test_compact_round_trip(two_views, assert_close):
     mask = np.asarray(gbuffer.mask)
     np.testing.assert_array_equal(index, np.flatnonzero(mask))
     assert compact.shape == (index.size,) and np.all(np.asarray(compact.mask))
-    per_pixel = lambda g: (g.depth, g.triangle_id, g.barycentrics, g.vertex_ids, g.front_facing,  # noqa: E731
-                           g.surface.position, g.surface.normal, g.surface.albedo, g.surface.view_dir)
-    for full, small in zip(per_pixel(gbuffer), per_pixel(compact)):
+
+    def per_pixel(g):
+        s = g.surface
+        return (
+            g.depth,
+            g.triangle_id,
+            g.barycentrics,
+            g.vertex_ids,
+            g.front_facing,
+            s.position,
+            s.normal,
+            s.albedo,
+            s.view_dir,
+        )
+
+    for full, small in zip(per_pixel(gbuffer), per_pixel(compact), strict=True):
         full, small = np.asarray(full), np.asarray(small)
         flat = full.reshape((mask.size,) + full.shape[2:])
         rebuilt = flat.copy()
@@ -380,7 +469,9 @@ def test_compact_round_trip(two_views, assert_close):
         effects = lf.Effects.of(scene, shading=shading)
         image = np.asarray(shade(gbuffer, scene.rig, scene.material, effects)).reshape(-1, 3)
         pixels = np.asarray(shade(compact, scene.rig, scene.material, effects))
-        assert_close(pixels, image[index], rtol=1e-6, atol=1e-7, what=f"{shading} shading of compacted pixels")
+        assert_close(
+            pixels, image[index], rtol=1e-6, atol=1e-7, what=f"{shading} shading of compacted pixels"
+        )
     # An explicit pixel list may include background pixels; they stay background.
     chosen, kept = gbuffer.compact(np.array([0, index[3], index[7]]))
     np.testing.assert_array_equal(np.asarray(chosen.mask), [False, True, True])
@@ -394,8 +485,9 @@ def test_concatenate_gbuffers_reindexes_vertices(two_views, assert_close):
     sizes = [c.shape[0] for c in compacts]
     assert joined.shape == (sum(sizes),)
     assert joined.vertex_surface.position.shape == (2 * mesh.num_vertices, 3)
-    np.testing.assert_array_equal(np.asarray(joined.vertex_ids[sizes[0]:]),
-                                  np.asarray(compacts[1].vertex_ids) + mesh.num_vertices)
+    np.testing.assert_array_equal(
+        np.asarray(joined.vertex_ids[sizes[0] :]), np.asarray(compacts[1].vertex_ids) + mesh.num_vertices
+    )
     scene = _shiny_scene(mesh)
     effects = lf.Effects.of(scene, shading="vertex")  # per-vertex specular depends on each view's view dirs
     together = np.asarray(shade(joined, scene.rig, scene.material, effects))
