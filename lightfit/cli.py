@@ -262,11 +262,15 @@ class _Console:
     def __init__(self, *, quiet: bool = False, debug: bool = False, json_lines: bool = False):
         self.quiet, self.debug, self.json_lines = quiet, debug, json_lines
         self.interactive = not quiet and _isatty(sys.stdout) and _isatty(sys.stderr)
-        self._progress = None
+        self._live = None  # the rich console of a running progress display
 
     def out(self, text: str = "") -> None:
         """A report or message for people (not with --quiet or --json)."""
-        if not self.quiet and not self.json_lines:
+        if self.quiet or self.json_lines:
+            return
+        if self._live is not None:  # above the progress bar, unwrapped, no markup (reports contain "[[")
+            self._live.print(text, markup=False, highlight=False, soft_wrap=True)
+        else:
             print(text, flush=True)
 
     def json(self, data: dict) -> None:
@@ -294,8 +298,12 @@ class _Console:
         progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                             TimeElapsedColumn(), console=Console(), transient=True)
         with progress:
-            task = progress.add_task(what, total=total)
-            yield _RichProgress(progress, task)
+            self._live = progress.console
+            try:
+                task = progress.add_task(what, total=total)
+                yield _RichProgress(progress, task)
+            finally:
+                self._live = None
 
 
 class _NoProgress:
@@ -711,12 +719,13 @@ def _print_summary(outcomes: Sequence[Outcome], console: _Console) -> None:
         return
     rows = _summary_rows(outcomes)
     if console.interactive:
+        from rich import box
         from rich.console import Console
         from rich.table import Table
 
-        table = Table(title="lightfit fit: summary", title_justify="left")
+        table = Table(title="lightfit fit: summary", title_justify="left", box=box.SIMPLE_HEAD)
         for index, header in enumerate(_SUMMARY_HEADER):
-            table.add_column(header, justify="right" if index >= 4 else "left", no_wrap=index not in (0, 2))
+            table.add_column(header, justify="right" if index >= 4 else "left", no_wrap=index != 0)
         styles = {"converged": "green", "input error": "red", "failed": "red"}
         for row in rows:
             table.add_row(*row, style=styles.get(row[1], "yellow"))

@@ -33,8 +33,33 @@ SIZE = 48
 # ----------------------------------------------------------------------------------------------- helpers
 
 
+def _python_m_lightfit(*args: str, cwd: Path = REPO, **kwargs):
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", "lightfit", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def _run(*args: str, cwd: Path = REPO, timeout: float = 240) -> subprocess.CompletedProcess:
+    process = _python_m_lightfit(*args, cwd=cwd)
+    stdout, stderr = process.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
 @pytest.fixture(scope="module")
-def good(tmp_path_factory) -> Path:
+def readme_command(tmp_path_factory):
+    """The README's first command, started in the background as soon as the first test needs a capture (it
+    compiles in its own process while the in-process tests run); `test_readme_first_command_recovers_the_truth`
+    waits for it and checks the outcome."""
+    out = tmp_path_factory.mktemp("readme") / "lightfit-out"
+    process = _python_m_lightfit("fit", "examples/sphere_1light", "--out", str(out))
+    yield process, out
+    if process.poll() is None:
+        process.kill()
+        process.communicate()
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory, readme_command) -> Path:
     """The demo scene at 48 x 48 (sphere, one directional light + ambient, sRGB 8-bit, noise 0.005):
     identical to ``lightfit demo --size 48``'s capture, so the demo test reuses the compiled fit."""
     from data_synth import write_spec
@@ -441,12 +466,6 @@ def test_version_and_help(capsys):
 # ---------------------------------------------------------------------------------------------- subprocess
 
 
-def _run(*args: str, cwd: Path = REPO, timeout: float = 240) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "lightfit", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=timeout)
-
-
 def test_subprocess_bad_input_and_version(bad_captures, tmp_path):
     wrong_type, missing = bad_captures["wrong-typed field"], bad_captures["missing image"]
     done = _run("fit", str(wrong_type), str(missing), "--out", str(tmp_path / "out"), "--no-plots", "--quiet")
@@ -462,17 +481,17 @@ def test_subprocess_bad_input_and_version(bad_captures, tmp_path):
     assert version.returncode == 0 and version.stdout.startswith("lightfit ")
 
 
-def test_readme_first_command_recovers_the_truth(tmp_path):
+def test_readme_first_command_recovers_the_truth(readme_command):
     """The README's first command, run from the repository: ``lightfit fit examples/sphere_1light --out ...``.
 
     The bundled example was written by data_synth: a Phong sphere (ks 0.3, n 32), one directional light and
     ambient, 96 x 96 px, sRGB 8-bit, read noise sigma 0.005 of full scale plus shot noise (gain 2.5e-4). The
     fit must find the direction within 1 degree and the intensities within 3 %, and write both pictures.
     """
-    out = tmp_path / "lightfit-out"
-    done = _run("fit", "examples/sphere_1light", "--out", str(out))
-    assert done.returncode == 0, done.stderr
-    assert "Traceback" not in done.stderr
+    process, out = readme_command
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr and "[[Fit Statistics]]" in stdout and "summary:" in stdout
     folder = out / "sphere_1light"
     for name in ("fit.png", "convergence.png"):
         image = cv2.imread(str(folder / name))
