@@ -39,7 +39,7 @@ from benchmarks.common import (  # noqa: E402
     write_csv,
     write_markdown,
 )
-from lightfit.batch import batch_sharding, pad_pixels, shard_batch, solve_many, stack  # noqa: E402
+from lightfit.batch import batch_sharding, pad_pixels, shard_batch, solve_many  # noqa: E402
 from lightfit.fit import FitOptions, prepare  # noqa: E402
 from lightfit.params import Parameterization  # noqa: E402
 from lightfit.problem import model_values  # noqa: E402
@@ -49,40 +49,47 @@ MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
 
 
 def members(count: int, seed: int = 0, bucket: int | None = 1024):
-    """``count`` problems (stacked-ready, padded to ``bucket``) and their perturbed-truth anchors."""
+    """A stacked batch of ``count`` problems (pixel axis padded to ``bucket``) and their perturbed-truth
+    anchors, built with vmap (one rasterization; per-member light directions and noise)."""
     vertices, faces = icosphere(3)
     mesh = lf.Mesh.from_arrays(vertices, faces)
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=SIZE, height=SIZE, fov_y_degrees=45)
     effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
-    gbuffer_problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(camera, np.zeros((SIZE, SIZE, 3),
-                                                                                          np.float32))],
-                                          effects, lf.Sensor(), lf.NoiseModel(0.0, 0.01, 32, False))
+    blank = lf.Observation(camera, np.zeros((SIZE, SIZE, 3), np.float32))
+    base, _ = lf.build_problem(mesh, MATERIAL, [blank], effects, lf.Sensor(), lf.NoiseModel(0.0, 0.01, 32, False))
+    pixels = base.num_pixels
+    if bucket:
+        base = pad_pixels(base, -(-pixels // bucket) * bucket)
     rng = np.random.default_rng(seed)
-    problems, anchors = [], []
-    render = jax.jit(lambda rig: model_values(gbuffer_problem, rig, MATERIAL))
-    for _ in range(count):
-        direction = rng.normal(size=3)
-        direction[2] = abs(direction[2]) + 1.0
-        direction /= np.linalg.norm(direction)
+    directions = rng.normal(size=(count, 3))
+    directions[:, 2] = np.abs(directions[:, 2]) + 1.0
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    starts = directions + rng.normal(0.0, 0.12, (count, 3))
+    starts /= np.linalg.norm(starts, axis=1, keepdims=True)
+    noise = rng.normal(0.0, 0.01, (count,) + base.observed.shape).astype(np.float32)
+    intensity_start = 0.8 * (1 + 0.2 * rng.normal(size=count))
+    ambient_start = 0.05 * (1 + 0.2 * rng.normal(size=count))
+
+    def one(direction, noise_draw, start, intensity, ambient):
         truth = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
-        clean = render(truth)
-        observed = jnp.clip(clean + rng.normal(0.0, 0.01, clean.shape).astype(np.float32), 0.0, 1.0)
-        problem = gbuffer_problem.with_observed(observed)
-        if bucket:
-            problem = pad_pixels(problem, -(-problem.num_pixels // bucket) * bucket)
-        problems.append(problem)
-        start = direction + rng.normal(0.0, 0.12, 3)
-        guess = lf.LightRig([lf.DirectionalLight(start / np.linalg.norm(start), 0.8 * (1 + 0.2 * rng.normal()))],
-                            lf.AmbientLight(0.05 * (1 + 0.2 * rng.normal())))
-        anchors.append(Parameterization.anchored(guess, MATERIAL, free, problem.length_scale))
-    return problems, anchors, gbuffer_problem.num_pixels
+        observed = jnp.clip(model_values(base, truth, MATERIAL) + noise_draw, 0.0, 1.0)
+        guess = lf.LightRig([lf.DirectionalLight(start, intensity)], lf.AmbientLight(ambient))
+        return base.with_observed(observed), Parameterization.anchored(guess, MATERIAL, free, base.length_scale)
+
+    problems, anchors = jax.jit(jax.vmap(one))(directions, noise, starts, intensity_start, ambient_start)
+    return problems, anchors, pixels
+
+
+def take(tree, count: int):
+    return jax.tree_util.tree_map(lambda x: x[:count], tree)
 
 
 def time_batch(problems, anchors, options, repeats: int):
-    devices = jax.local_devices()
-    sharding = batch_sharding(len(problems), devices)
-    stacked_problems = shard_batch(stack(problems), sharding)
-    stacked_anchors = shard_batch(stack(anchors), sharding)
+    """``problems``/``anchors``: stacked batches."""
+    size = int(problems.observed.shape[0])
+    sharding = batch_sharding(size, jax.local_devices())
+    stacked_problems = shard_batch(problems, sharding)
+    stacked_anchors = shard_batch(anchors, sharding)
     start = time.perf_counter()
     out = jax.block_until_ready(solve_many(stacked_problems, stacked_anchors, options))
     compile_s = time.perf_counter() - start
@@ -93,7 +100,7 @@ def time_batch(problems, anchors, options, repeats: int):
         times.append(time.perf_counter() - start)
     steps = np.asarray(out[4])
     status = np.asarray(out[3])
-    bytes_per_member = sum(x.nbytes for x in jax.tree_util.tree_leaves(stacked_problems)) / len(problems)
+    bytes_per_member = sum(x.nbytes for x in jax.tree_util.tree_leaves(stacked_problems)) / size
     return compile_s, float(np.median(times)), steps, status, bytes_per_member
 
 
@@ -104,6 +111,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", type=str, default=None)
     parser.add_argument("--devices", type=int, default=None, help="forced host device count (CPU)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--max-steps", type=int, default=30, help="step cap: a vmapped loop runs to its slowest member")
     args = parser.parse_args(argv)
     gpu = jax.devices()[0].platform == "gpu"
     if args.sizes:
@@ -112,14 +120,14 @@ def main(argv=None) -> int:
         sizes = [1, 8, 32]
     else:
         sizes = [1, 16, 128, 1024, 4096, 16384] if gpu else [1, 4, 16, 64, 256]
-    options = FitOptions(max_steps=30)
+    options = FitOptions(max_steps=args.max_steps)
     machine = machine_info(args.quick)
     machine["devices"] = len(jax.local_devices())
     rows = []
     problems_all, anchors_all, pixels = members(max(sizes))
     for size in sizes:
-        compile_s, steady_s, steps, status, member_bytes = time_batch(problems_all[:size], anchors_all[:size],
-                                                                       options, args.repeats)
+        compile_s, steady_s, steps, status, member_bytes = time_batch(take(problems_all, size),
+                                                                       take(anchors_all, size), options, args.repeats)
         rows.append({"batch": size, "devices": machine["devices"], "pixels": pixels,
                      "compile_s": compile_s, "steady_s": steady_s, "fits_per_s": size / steady_s,
                      "steps_median": float(np.median(steps)), "steps_max": int(steps.max()),
@@ -146,7 +154,7 @@ def main(argv=None) -> int:
                                   ("steps_median", "steps (median)"), ("steps_max", "steps (max)"),
                                   ("converged", "converged"), ("bytes_per_member", "bytes/member")])
     setup = (f"{pixels} foreground pixels per 64x64 member, one directional light + ambient + shininess "
-             "(9 parameters), LM (normal equations + Cholesky), float32, max 30 steps, from a perturbed truth. "
+             f"(9 parameters), LM (normal equations + Cholesky), float32, max {args.max_steps} steps, from a perturbed truth. "
              "Padding `bucket-1024`: pixel axis padded to a multiple of 1024 (what `fit_batch` does); `none`: exact.")
     exponent = f"steady-state time ~ batch^{law.get('exponent', float('nan')):.3f} (bucketed rows, batch > 1)"
     md = write_markdown(output_path(args.out, "batch" + suffix, ".md"), "Batch fitting throughput", machine,

@@ -5,8 +5,13 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 * directional light direction: ``normalize(d0 + a e1 + b e2)`` with ``(e1, e2)`` an orthonormal basis of the
   tangent plane at ``d0`` -- two degrees of freedom, no pole singularity, ``(a, b)`` in radians near 0;
 * point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene radius);
-* intensities (per light and ambient, per RGB channel): ``I0 * exp(theta)``, so they stay positive and
-  ``theta`` is a relative change;
+* intensities (per light and ambient, per RGB channel): ``I0 + s0 * theta`` with ``s0 = max(|I0|, 1e-4 *
+  peak)`` (``peak`` the rig's largest intensity), so ``theta`` is a relative change. The map is linear, not
+  ``I0 * exp(theta)``: a light or ambient term whose true intensity is within the noise of zero (behind the
+  object, too dim, coinciding with another light, a dark background) must be able to reach zero and go
+  below it. Under a log map zero is infinitely far away: the cost flattens as ``I -> 0``, the solver crawls
+  and stops short of the minimum, and the error bar (``I * std(theta)``) collapses to nothing at the floor.
+  A slightly negative fitted intensity simply means "consistent with zero";
 * shininess: ``n = 1 + (n0 - 1) * exp(theta)``, so ``n >= 1``;
 * optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``.
 
@@ -30,7 +35,7 @@ from jaxtyping import Array, Float
 from lightfit.numerics import safe_normalize
 from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, InvalidSceneError, LightRig, Material, PointLight
 
-# Intensities are anchored no lower than this fraction of the brightest one, so log-parameters stay finite.
+# An intensity's step scale is no smaller than this fraction of the brightest one (see `intensity_scales`).
 _INTENSITY_FLOOR = 1e-4
 # Shininess anchors keep n0 - 1 at least this large, for the same reason.
 _SHININESS_EXCESS_FLOOR = 1e-3
@@ -121,24 +126,16 @@ class Parameterization(eqx.Module):
     @classmethod
     def anchored(cls, rig: LightRig, material: Material, free: FreeParameters,
                  length_scale: float | Array) -> Parameterization:
-        """Anchor at ``rig``/``material``: normalizes directions and floors intensities and ``n - 1`` so that
-        every log-parameter is finite."""
+        """Anchor at ``rig``/``material``: normalizes directions and floors ``n - 1`` so that the shininess
+        log-parameter is finite. Intensities are kept as they are (any sign; see `intensity_scales`)."""
         if rig.kinds != free.kinds:
             raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, the free parameters expect {free.kinds}")
-        peak = jnp.maximum(max([jnp.max(light.intensity) for light in rig.lights] + [jnp.max(rig.ambient.intensity)]),
-                           1e-12)
-        floor = _INTENSITY_FLOOR * peak
-
-        def floored(intensity):
-            return jnp.maximum(intensity, floor)
-
         lights = []
         for light in rig.lights:
-            light = eqx.tree_at(lambda li: li.intensity, light, floored(light.intensity))
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction))
             lights.append(light)
-        ambient = AmbientLight(floored(rig.ambient.intensity)) if free.ambient else rig.ambient
+        ambient = rig.ambient
         material = material
         if free.shininess:
             material = eqx.tree_at(lambda m: m.shininess, material,
@@ -166,8 +163,9 @@ class Parameterization(eqx.Module):
             offset += size
             return block
 
+        light_scales, ambient_scale = intensity_scales(self.anchor_rig)
         lights = []
-        for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases)):
+        for index, (light, basis, scale) in enumerate(zip(self.anchor_rig.lights, self.bases, light_scales)):
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction + take(2) @ basis))
             elif isinstance(light, PointLight):
@@ -175,11 +173,11 @@ class Parameterization(eqx.Module):
             elif isinstance(light, AreaLight):
                 light = eqx.tree_at(lambda li: li.center, light, light.center + self.length_scale * take(3))
             if self.free.held_intensity != index:
-                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity * jnp.exp(take(3)))
+                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity + scale * take(3))
             lights.append(light)
         ambient = self.anchor_rig.ambient
         if self.free.ambient:
-            ambient = AmbientLight(ambient.intensity * jnp.exp(take(3)))
+            ambient = AmbientLight(ambient.intensity + ambient_scale * take(3))
         material = self.anchor_material
         if self.free.shininess:
             n0 = material.shininess
@@ -194,12 +192,21 @@ class Parameterization(eqx.Module):
         return jnp.zeros(self.free.size, self.anchor_material.kd.dtype)
 
 
+def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
+    """Per light and for the ambient term, the ``(3,)`` intensity change of a unit step of ``theta``:
+    ``max(|I|, 1e-4 * peak)`` with ``peak`` the rig's largest intensity (1e-12 if all are zero)."""
+    peak = jnp.max(jnp.abs(jnp.stack([light.intensity for light in rig.lights] + [rig.ambient.intensity])))
+    floor = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
+    return (tuple(jnp.maximum(jnp.abs(light.intensity), floor) for light in rig.lights),
+            jnp.maximum(jnp.abs(rig.ambient.intensity), floor))
+
+
 def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale: float
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Per ``theta`` entry, for a parameterization anchored at ``rig``/``material``: the natural value (tilts
     0, since the direction is reported as a vector; intensities linear RGB; positions world units; ``n``;
-    scales 1) and the factor from local units to natural units (degrees per radian for tilts, the value for
-    log-parameters, ``length_scale`` for positions, ``n - 1`` for shininess)."""
+    scales 1) and the factor from local units to natural units (degrees per radian for tilts, `intensity_scales`
+    for intensities, the value for the log-scales, ``length_scale`` for positions, ``n - 1`` for shininess)."""
     values: list[float] = []
     scale: list[float] = []
 
@@ -207,15 +214,16 @@ def natural_units(rig: LightRig, material: Material, free: FreeParameters, lengt
         values.extend(np.atleast_1d(np.asarray(value, np.float64)).tolist())
         scale.extend(np.atleast_1d(np.asarray(factor, np.float64)).tolist())
 
+    light_scales, ambient_scale = intensity_scales(rig)
     for index, light in enumerate(rig.lights):
         if isinstance(light, DirectionalLight):
             add([0.0, 0.0], [np.degrees(1.0)] * 2)
         else:
             add(light.position if isinstance(light, PointLight) else light.center, [float(length_scale)] * 3)
         if free.held_intensity != index:
-            add(light.intensity, light.intensity)
+            add(light.intensity, light_scales[index])
     if free.ambient:
-        add(rig.ambient.intensity, rig.ambient.intensity)
+        add(rig.ambient.intensity, ambient_scale)
     if free.shininess:
         add(material.shininess, float(material.shininess) - 1.0)
     for enabled in (free.ks, free.albedo_scale):
