@@ -57,6 +57,7 @@ _PRECISIONS = ("f32", "f64")
 _SOLVERS = ("lm", "gn", "dogleg", "bfgs")
 _LINEAR_SOLVERS = ("cholesky", "svd", "qr")
 _ROBUST = ("none", "huber", "cauchy")
+_FLOAT_SUFFIXES = (".exr", ".tif", ".tiff")
 
 
 class UsageError(Exception):
@@ -785,6 +786,8 @@ def _run_fit(args, console: _Console) -> int:
 def _run_render(args, console: _Console) -> int:
     import numpy as np
 
+    import cv2
+
     from lightfit.capture import CaptureError, float_image_suffix, read_capture, read_truth, write_image
     from lightfit.effects import Effects
     from lightfit.render import render
@@ -803,10 +806,16 @@ def _run_render(args, console: _Console) -> int:
     scene = Scene(capture.mesh, material, rig=rig)
     effects = Effects.of(scene, shading=capture.shading, specular_model=capture.specular_model)
     bit_depth = capture.noise.bit_depth
-    suffix = float_image_suffix() if bit_depth == 32 else ".png"
+
+    def suffix(view) -> str:  # the photo's own format where this OpenCV can write it
+        own = Path(view.file).suffix.lower()
+        if bit_depth != 32:
+            return ".png"
+        return own if own in _FLOAT_SUFFIXES and cv2.haveImageWriter(f"x{own}") else float_image_suffix()
+
     out: Path = args.out
     _prepare_out(out)
-    targets = [out / f"{view.name}{suffix}" for view in capture.views]
+    targets = [out / f"{view.name}{suffix(view)}" for view in capture.views]
     existing = [t for t in targets if t.exists()]
     if existing and not args.overwrite:
         raise UsageError(f"{existing[0]}: exists; pass --overwrite to replace it")
