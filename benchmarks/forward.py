@@ -403,6 +403,9 @@ def run_rss_probe(frequency: int, size: int, log) -> dict:
     env = dict(
         os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
     )
+    # On a GPU this process already holds XLA's preallocated pool (75% of the card): the probe allocates on
+    # demand instead, which is also what makes its device peak meaningful.
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
     if done.returncode != 0:
         log(f"  RSS probe failed: {done.stderr[-2000:]}")
