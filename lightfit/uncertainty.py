@@ -1,8 +1,9 @@
 """Uncertainty: covariance from the whitened Jacobian, the Cramér–Rao bound, and identifiability in words.
 
 At the solution the parameterization is re-anchored (``theta = 0`` there), so the covariance of ``theta`` is
-in local units: radians for direction tilts, relative units for log-intensities and ``n - 1``, scene radii for
-positions. `lightfit.params.natural_units` turns their square roots into natural standard errors.
+in local units: radians for direction tilts, relative units for intensities (`lightfit.params.intensity_scales`)
+and ``n - 1``, scene radii for positions. `lightfit.params.natural_units` turns their square roots into natural
+standard errors.
 
 With residuals whitened by the noise model, ``J^T J`` is the Fisher information and its (pseudo-)inverse the
 covariance; evaluated at the true parameters it is the Cramér–Rao bound. Without a noise model the residuals
