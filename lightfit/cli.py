@@ -601,19 +601,25 @@ def _report_text(result, path: Path, view, truth) -> str:
 
 
 def _write_result_folder(folder: Path, capture, result, views, extra: dict, report: str, title: str,
-                         plots: bool, started: float) -> dict:
-    """The four files of one result (result.json last); returns the result.json content."""
+                         plots: bool, started: float, console: _Console | None = None) -> dict:
+    """The four files of one result (result.json last); returns the result.json content. A figure that
+    cannot be drawn is a warning (and ``plots_error`` in result.json), not a lost fit."""
     from lightfit.report import result_to_json
 
     folder.mkdir(parents=True, exist_ok=True)
     _write_text(folder / REPORT_FILE, report)
     if plots:
-        from lightfit import plots as figures
-
         start = time.perf_counter()
-        figures.save_fit_figure(folder / FIT_FIGURE, figures.view_panels(capture, result, views), title=title)
-        figures.save_convergence_figure(folder / CONVERGENCE_FIGURE, result.history,
-                                        title=f"{title}: {result.solver}, {result.status}")
+        try:
+            from lightfit import plots as figures
+
+            figures.save_fit_figure(folder / FIT_FIGURE, figures.view_panels(capture, result, views), title=title)
+            figures.save_convergence_figure(folder / CONVERGENCE_FIGURE, result.history,
+                                            title=f"{title}: {result.solver}, {result.status}")
+        except Exception as error:  # noqa: BLE001 - keep the fit, say what went wrong with the picture
+            extra["plots_error"] = f"{type(error).__name__}: {error}"
+            if console is not None:
+                console.warn(f"{folder.name}: the figures were not written ({extra['plots_error']})")
         extra["timing"]["plots_s"] = time.perf_counter() - start
     extra["timing"]["total_s"] = time.perf_counter() - started
     data = _json_safe(result_to_json(result, extra=extra))
@@ -671,7 +677,7 @@ def fit_capture(path: Path, name: str, settings: FitSettings, console: _Console)
             title = name if view is None else f"{name} / {view.name}"
             views = capture.views if view is None else [view]
             data = _write_result_folder(folder, capture, result, views, extra, report, title, settings.plots,
-                                        start)
+                                        start, console)
             records.append((view, result, data, report))
 
     try:

@@ -341,6 +341,21 @@ def test_interrupted_write_leaves_nothing_partial(good, tmp_path, monkeypatch, c
     assert "Traceback" not in capsys.readouterr().err
 
 
+def test_a_failing_figure_does_not_lose_the_fit(good, tmp_path, monkeypatch, capsys):
+    from lightfit import plots
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no canvas")
+
+    monkeypatch.setattr(plots, "view_panels", broken)
+    out = tmp_path / "out"
+    assert cli.main(["fit", str(good), "--out", str(out), "--no-plots", "--plots", "--quiet"]) == 0
+    data = _result(out, "good")
+    assert data["success"] and data["plots_error"] == "RuntimeError: no canvas"
+    assert not (out / "good" / "fit.png").exists()
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_runtime_failure_and_non_convergence_exit_1(good, tmp_path, monkeypatch, capsys):
     """A fit that raises is reported and the batch goes on; a fit that does not converge is written (with
     its status) and makes the exit status 1. --debug shows the traceback."""
