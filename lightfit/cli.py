@@ -198,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit = commands.add_parser("fit", help="fit the light rig of one or more capture folders",
                               description="Fit the light rig of each capture folder and write its results.",
                               epilog=_FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    fit.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="capture folders (see data_synth/FORMAT.md)")
+    fit.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
+                     help='capture folders (see "The capture folder" in README.md)')
     fit.add_argument("--out", "-o", type=Path, default=Path(DEFAULT_OUT),
                      help=f"output folder (default ./{DEFAULT_OUT})")
     fit.add_argument("--rig", default=None, metavar="KIND:N,...",

@@ -217,6 +217,8 @@ def fit_problem(problem: Problem, free: FreeParameters, *, options: FitOptions =
                 templates: tuple | None = None) -> FitResult:
     """Fit ``free`` parameters to a built `Problem`. See `fit_observations` for the arguments."""
     start_time = time.perf_counter()
+    record_history = options.record_history
+    options = dataclasses.replace(options, record_history=False)  # not part of the compiled solve's key
     material = problem.material
     length_scale = problem.length_scale
     starts: list[tuple[LightRig, Material]] = []
@@ -252,7 +254,7 @@ def fit_problem(problem: Problem, free: FreeParameters, *, options: FitOptions =
         status_index, n_steps = int(status_r[0]), n_steps + int(steps_r[0])
 
     history = None
-    if options.record_history:
+    if record_history:
         history = _history(problem, _index(params, best), options)
 
     return assess(problem, free, rig, material, options=options, status_index=status_index, steps=n_steps,
