@@ -9,6 +9,7 @@ away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf 
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax.scipy.special import ndtr
 from jaxtyping import Array, ArrayLike, Float
 
 # Squared norms below this are treated as zero vectors. Far below any geometric length in this library
@@ -69,3 +70,33 @@ def safe_divide(numerator: Float[ArrayLike, "..."], denominator: Float[ArrayLike
 def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Array, "..."]:
     """Dot product over the last axis, broadcasting leading axes."""
     return jnp.sum(jnp.asarray(a) * jnp.asarray(b), axis=-1)
+
+
+_INV_SQRT_2PI = 0.3989422804014327
+
+
+def _normal_pdf(z):
+    return _INV_SQRT_2PI * jnp.exp(-0.5 * z * z)
+
+
+def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..."], upper: float = 1.0
+                        ) -> Float[Array, "..."]:
+    """The mean reading of a sensor that saturates, adds Gaussian noise, clips at zero and whose top-coded
+    readings are discarded: ``E[max(X, 0) | X < upper]`` for ``X ~ Normal(min(mean, upper), std^2)``.
+
+    ``min(mean, upper)`` is the full well (the clean value cannot exceed full scale); clipping the noisy value
+    at 0 raises the mean of dark pixels (to ``0.40 std`` at ``mean = 0``), and discarding readings at the top
+    lowers the mean of pixels near full scale (to ``upper - 0.80 std`` at ``mean >= upper``). Far from both
+    ends it is ``mean``. Smooth and increasing in ``mean`` for every real ``mean`` (a negative ``mean``, from a
+    negative fitted intensity, tends to 0 with a non-zero slope). ``std = 0`` (or non-finite) gives
+    ``clip(mean, 0, upper)``. Finite values and gradients for every finite input.
+    """
+    x = jnp.minimum(jnp.asarray(mean), upper)
+    std = jnp.asarray(std)
+    noisy = jnp.isfinite(std) & (std > 0)
+    s = jnp.where(noisy, std, 1.0)
+    a, b = x / s, (upper - x) / s  # b >= 0, so ndtr(b) >= 1/2: no division by ~0
+    # E[max(X, 0); X < upper] = x (P(X > 0) - P(X >= upper)) + s (pdf(a) - pdf(b)), written with ndtr(a)
+    # and ndtr(-b) so that neither tail cancels catastrophically.
+    truncated = x * (ndtr(a) - ndtr(-b)) + s * (_normal_pdf(a) - _normal_pdf(b))
+    return jnp.where(noisy, truncated / ndtr(b), jnp.clip(x, 0.0, upper))

@@ -11,6 +11,14 @@ directly. With a known `NoiseModel`, each channel is whitened by its standard de
 encoded value and is carried to the linear domain through the decoding curve's slope. Without one, all
 residuals weigh 1 and the covariance is scaled by the reduced chi-square (as lmfit does). Pixels with any
 channel at the top code are dropped: a clipped value says only "at least this bright".
+
+**Clipping in the mean.** The camera clips its noisy reading at 0, and the pixels kept are those whose reading
+stayed below the top. With a noise model the residual therefore compares the photo with the mean of such a
+reading, `lightfit.numerics.clipped_normal_mean` of the model at the pixel's noise standard deviation, not with
+the model itself: in dark regions (a dim photo, a black background under a strong light) the clipped noise
+averages ``0.4 sigma`` above zero, and next to saturated regions the kept readings average below full scale;
+compared with the raw model both biased intensities by 2 to 4 standard errors. More than 5 standard deviations
+from 0 and from full scale the two agree to float precision.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from lightfit.effects import Effects
+from lightfit.numerics import clipped_normal_mean
 from lightfit.raster import GBuffer, concatenate_gbuffers, rasterize
 from lightfit.scene import Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
@@ -202,7 +211,10 @@ def residuals(theta: jnp.ndarray, args) -> jnp.ndarray:
     robust, robust_scale)``."""
     problem, param, robust, robust_scale = args
     rig, material = param.unpack(theta)
-    r = problem.weights * (model_values(problem, rig, material) - problem.observed)
+    predicted = model_values(problem, rig, material)
+    if problem.noise_known:  # the mean of a reading clipped at 0 and kept below the top (module docstring)
+        predicted = clipped_normal_mean(predicted, 1.0 / problem.weights)
+    r = problem.weights * (predicted - problem.observed)
     if robust is not None:
         r = r * _robust_factor(r, robust, robust_scale)
     return r.reshape(-1)
