@@ -108,6 +108,13 @@ NEAR_CASES = [
         (0, 0, 1),
         1e-3,
     ),
+    (  # two corners exactly on the camera plane (z = 0): a naive projection divides by zero there
+        "wall-from-camera-plane",
+        [(0.3, -L, 0), (0.3, -L, L), (0.3, L, L), (0.3, L, 0)],
+        (0, 0, 0),
+        (0, 0, 1),
+        1e-3,
+    ),
     (
         "tilted-through-view",
         [(-L, -L, -L + 1), (L, -L, -L + 1), (L, L, L + 1), (-L, L, L + 1)],
