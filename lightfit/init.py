@@ -166,8 +166,15 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     b = target * w
     gram = jnp.einsum("pck,pcl->ckl", A, A)
     rhs = jnp.einsum("pck,pc->ck", A, b)
-    ridge = 1e-9 * jnp.trace(gram, axis1=1, axis2=2)[:, None, None] + 1e-20
-    solution = jnp.linalg.solve(gram + ridge * jnp.eye(gram.shape[-1]), rhs[..., None])[..., 0]  # (3, K[+1])
+    # Equilibrate before solving: a light 100 radii away at unit intensity gives a column ~1e4 times smaller
+    # than the ambient one, and in float32 the raw normal equations (condition ~1e8) returned garbage
+    # intensities, so the candidates nearest the truth scored worst. A column the light never reaches (zero)
+    # keeps scale 1 and the ridge sends its intensity to 0.
+    diagonal = jnp.diagonal(gram, axis1=1, axis2=2)  # (3, K[+1])
+    scale = jnp.where(diagonal > 0, jnp.sqrt(jnp.where(diagonal > 0, diagonal, 1.0)), 1.0)
+    unit_gram = gram / (scale[:, :, None] * scale[:, None, :])
+    ridge = 1e-6 * jnp.eye(gram.shape[-1], dtype=gram.dtype)
+    solution = jnp.linalg.solve(unit_gram + ridge, (rhs / scale)[..., None])[..., 0] / scale  # (3, K[+1])
     solution = positive_part(solution)
     model = jnp.einsum("pck,ck->pc", basis, solution) + (0.0 if fit_ambient else fixed_ambient)
     cost = 0.5 * jnp.sum(((model - problem.observed) * w) ** 2)
