@@ -7,7 +7,8 @@
 2. **Highlight peak.** The pixel the Lambertian model under-predicts most is taken as a specular peak; for
    Phong the light is then the mirror of the view direction, ``L = 2 (N . V) N - V``.
 3. **Candidate geometries.** Those directions plus a Fibonacci set over the camera side of the sphere (point
-   and area lights placed at a few distances along them), combined over lights with a seeded generator, and
+   and area lights placed along them at distances from just above the surface to 100 radii; the first light
+   tries every distance along both closed-form directions), combined over lights with a seeded generator, and
    crossed with a few shininess values.
 4. **Closed-form intensities.** For fixed geometry and shininess the image is linear in every intensity and
    the ambient term, per channel, so each candidate gets its best intensities from a small weighted
@@ -31,6 +32,9 @@ from lightfit.shading import shade
 
 _LIT_THRESHOLD = 0.05  # N.L below which a pixel is not used by the Lambertian solve (terminator, shadow)
 _TRIM_QUANTILE = 0.9  # residuals above this quantile are treated as highlights and dropped
+# Distances from the object center, in object radii, at which point and area light candidates are placed:
+# from just above the surface (1.1) to nearly directional (100).
+_DISTANCE_LADDER = (1.1, 1.5, 2.5, 5.0, 20.0, 100.0)
 
 
 def _lambertian_direction(problem: Problem, rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -117,10 +121,16 @@ def candidate_rigs(problem: Problem, kinds: tuple[str, ...], *, count: int = 48,
     templates = templates or (None,) * len(kinds)
     lambertian, highlight = _lambertian_direction(problem)
     camera_side = _unit(np.asarray(problem.gbuffer.surface.view_dir, np.float64).mean(axis=0))
-    directions = np.concatenate([lambertian[None], highlight[None], fibonacci_directions(count, camera_side)])
     center = _object_center(problem)
     radius = float(problem.length_scale)
-    distances = (2.5 * radius, 5.0 * radius)
+    distances = tuple(factor * radius for factor in _DISTANCE_LADDER)
+    closed_form = [lambertian, highlight]
+    if kinds and kinds[0] != "directional":
+        # Light 0 at every distance of the ladder along both closed-form directions: the solver cannot walk a
+        # point light from 2.5 radii to just above the surface or out to 100 radii (it lands in a local minimum
+        # or runs out of steps), but the closed-form intensities score each rung.
+        closed_form = [d for d in closed_form for _ in distances]
+    directions = np.concatenate([np.asarray(closed_form), fibonacci_directions(count, camera_side)])
     rng = np.random.default_rng(seed)
     rigs = []
     for candidate in range(count):
