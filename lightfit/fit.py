@@ -120,38 +120,42 @@ _DAMPING_HEADROOM = 100.0
 
 
 def _solver_residuals(options: FitOptions):
-    """The residual function handed to optimistix, ``(theta, args) -> (3 P,)``.
+    """The residual function handed to optimistix, ``(theta, (problem, param)) -> (3 P,)``.
 
     Its JVP materializes the Jacobian once with ``jacfwd`` (p tangents in one vmapped pass) and applies it as
     a matrix. optimistix linearizes the residual and lineax then applies the linearization (and its transpose)
     to every basis vector to form ``J^T J``; with the Jacobian as a matrix those are small matmuls instead of
     ``2 p`` passes through the shader. Derivatives are taken with respect to ``theta`` only: the problem and
-    the anchor are constants of a solve.
+    the anchor are constants of a solve. The robust loss (static) is closed over, not passed: a custom JVP
+    takes arrays only.
     """
     scale = 1.0 if options.solver == "bfgs" else _DAMPING_HEADROOM  # BFGS line-searches the cost: keep it O(N)
 
+    def whitened(theta, args):
+        problem, param = args
+        return residuals(theta, (problem, param, options.robust, options.robust_scale))
+
     @jax.custom_jvp
     def solver_residuals(theta, args):
-        return scale * residuals(theta, args)
+        return scale * whitened(theta, args)
 
     @solver_residuals.defjvp
     def _jvp(primals, tangents):
         theta, args = primals
         theta_dot = tangents[0]
         value = solver_residuals(theta, args)
-        jacobian = jax.jacfwd(residuals)(theta, args)
+        jacobian = jax.jacfwd(whitened)(theta, args)
         return value, scale * (jacobian @ theta_dot)
 
     return solver_residuals
 
 
 def _solve_one(problem: Problem, param: Parameterization, options: FitOptions):
-    args = (problem, param, options.robust, options.robust_scale)
     solver = options.make_solver(problem.observed.dtype)
-    solution = optx.least_squares(_solver_residuals(options), solver, param.zeros(), args=args,
+    solution = optx.least_squares(_solver_residuals(options), solver, param.zeros(), args=(problem, param),
                                   max_steps=options.max_steps, throw=False)
     theta = solution.value
-    cost = 0.5 * jnp.sum(residuals(theta, args) ** 2)
+    cost = 0.5 * jnp.sum(residuals(theta, (problem, param, options.robust, options.robust_scale)) ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     return theta, cost, status_index(solution.result), solution.stats["num_steps"]
 
@@ -177,9 +181,8 @@ def solve_batch(problem: Problem, params: Parameterization, options: FitOptions)
 
 def _history(problem: Problem, param: Parameterization, options: FitOptions) -> np.ndarray:
     """Cost after each step of the solver from ``param``'s anchor, stepping in Python (plots only)."""
-    args = (problem, param, options.robust, options.robust_scale)
+    args = (problem, param)
     solver = options.make_solver(problem.observed.dtype)
-
     solver_residuals = _solver_residuals(options)
 
     def fn(y, a):
@@ -190,7 +193,7 @@ def _history(problem: Problem, param: Parameterization, options: FitOptions) -> 
     state = solver.init(fn, y, args, {}, f_struct, None, frozenset())
     step = eqx.filter_jit(lambda y, s: solver.step(fn, y, args, {}, s, frozenset()))
     terminate = eqx.filter_jit(lambda y, s: solver.terminate(fn, y, args, {}, s, frozenset()))
-    cost = eqx.filter_jit(lambda y: 0.5 * jnp.sum(residuals(y, args) ** 2))
+    cost = eqx.filter_jit(lambda y: 0.5 * jnp.sum(residuals(y, args + (options.robust, options.robust_scale)) ** 2))
     costs = [float(cost(y))]
     for _ in range(options.max_steps):
         y, state, _ = step(y, state)

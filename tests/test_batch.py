@@ -121,15 +121,16 @@ SHARDED_SCRIPT = textwrap.dedent("""
     out = {}
     for label, devices in (("sharded", jax.devices()), ("single", jax.devices()[:1])):
         results, stats = fit_batch(problems, free, devices=devices)
-        out[label] = {"values": [r.values.tolist() for r in results], "devices": stats.devices,
-                      "status": [r.status for r in results]}
+        out[label] = {"values": [r.values.tolist() for r in results], "std": [r.std.tolist() for r in results],
+                      "devices": stats.devices, "status": [r.status for r in results]}
     json.dump(out, sys.stdout)
 """)
 
 
 def test_sharded_batch_equals_single_device():
     """With 4 forced host devices the batch axis is sharded (6 members padded to 8) and gives the same
-    results as one device."""
+    results as one device, to 1% of a standard error (float32 reductions run in another order, so the
+    iterates differ in the last bits and the solver may stop one step apart)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
@@ -140,5 +141,5 @@ def test_sharded_batch_equals_single_device():
     out = json.loads(completed.stdout)
     assert out["sharded"]["devices"] == 4 and out["single"]["devices"] == 1
     assert out["sharded"]["status"] == ["converged"] * 6
-    np.testing.assert_allclose(np.asarray(out["sharded"]["values"]), np.asarray(out["single"]["values"]),
-                               rtol=1e-5, atol=1e-6)
+    difference = np.abs(np.asarray(out["sharded"]["values"]) - np.asarray(out["single"]["values"]))
+    assert np.all(difference <= 0.01 * np.asarray(out["single"]["std"]) + 1e-7), difference.max()
