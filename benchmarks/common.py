@@ -4,8 +4,8 @@
   ``repeats`` further calls, each ended with ``jax.block_until_ready``; ``compile_s = first_s - median_s``.
 * **machine** (`machine_info`, `device_tag`): CPU model, cores, load average, JAX backend and
   ``jax.devices()[0].device_kind``, date; the tag (``cpu``, ``gpu-<card>``) goes into every output file name.
-* **output** (`write_csv`, `write_markdown`, `fmt`): CSV for machines, a Markdown table for people, both headed
-  by the machine and the date.
+* **output** (`write_csv`, `write_markdown`, `fmt`, `merge_rows`): CSV for machines, a Markdown table for
+  people, both headed by the machine and the date; rows of split sweeps merged (``--append``).
 * **power laws** (`power_law`): least squares in log-log, exponent and R^2.
 * **captures** (`build_capture`): the fixed benchmark captures, built with `data_synth` where it imports
   (it needs trimesh) and otherwise with the NumPy fallback here (icosphere / torus built in NumPy, rendered by
@@ -49,8 +49,16 @@ import lightfit  # noqa: E402
 from lightfit import init as _initial  # noqa: E402
 from lightfit.effects import Effects  # noqa: E402
 from lightfit.fit import free_parameters  # noqa: E402
-from lightfit.scene import (AmbientLight, AreaLight, Camera, DirectionalLight, LightRig, Material,  # noqa: E402
-                            Mesh, PointLight)
+from lightfit.scene import (  # noqa: E402
+    AmbientLight,
+    AreaLight,
+    Camera,
+    DirectionalLight,
+    LightRig,
+    Material,
+    Mesh,
+    PointLight,
+)
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
@@ -106,6 +114,22 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def lightfit_commit() -> str:
+    """``LIGHTFIT_COMMIT`` from the environment (for a copied tree), else ``git rev-parse`` of the checkout,
+    with ``+dirty`` when lightfit/ has uncommitted changes."""
+    if os.environ.get("LIGHTFIT_COMMIT"):
+        return os.environ["LIGHTFIT_COMMIT"]
+    import subprocess
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "lightfit"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (head + ("+dirty" if dirty else "")) if head else "unknown"
+
+
 def machine_info(quick: bool) -> dict[str, Any]:
     """What the numbers were measured on (written at the top of every result)."""
     try:
@@ -114,6 +138,7 @@ def machine_info(quick: bool) -> dict[str, Any]:
         load = "n/a"
     import optimistix
     return {
+        "lightfit_commit": lightfit_commit(),
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "device": device_kind(),
         "backend": jax.default_backend(),
@@ -220,10 +245,43 @@ def _csv_value(value):
     return value
 
 
+def _parse(value: str):
+    if value == "":
+        return None
+    if value in ("True", "False"):
+        return value == "True"
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return value
+
+
 def read_csv(path: Path) -> list[dict]:
+    """Rows of a `write_csv` file, values parsed back (int, float, bool, None for empty, else str)."""
     with open(path) as handle:
         lines = [line for line in handle if not line.startswith("#")]
-    return list(csv.DictReader(lines))
+    return [{key: _parse(value) for key, value in row.items()} for row in csv.DictReader(lines)]
+
+
+def merge_rows(old: list[dict], new: list[dict], key: Callable[[dict], tuple]) -> list[dict]:
+    """``old`` rows not re-measured in ``new`` (same ``key``), then ``new``: for sweeps split over several
+    invocations (``--append``). Keys are compared as strings, since CSV round trips change types."""
+    def skey(row):
+        return tuple(str(v) for v in key(row))
+
+    fresh = {skey(row) for row in new}
+    return [row for row in old if skey(row) not in fresh] + list(new)
+
+
+def previous_rows(path: Path, append: bool) -> list[dict]:
+    """The rows already in ``path`` when appending (none otherwise, or when there is no such file)."""
+    if not append or not path.exists():
+        return []
+    rows = read_csv(path)
+    note(f"appending to {path} ({len(rows)} earlier rows; re-measured ones are replaced)")
+    return rows
 
 
 def markdown_table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
@@ -297,13 +355,32 @@ class CaptureDef:
 
 
 CAPTURES: dict[str, CaptureDef] = {
-    "dir1": CaptureDef("dir1", "sphere", (LightDef("directional", 30, 20),), seed=101, suite_name="easy_sphere",
-                       description="sphere, 1 directional + ambient, Phong n=32 (= data_synth easy_sphere)"),
-    "dir_point": CaptureDef("dir_point", "torus", (LightDef("directional", 35, 30), LightDef("point", 50, 150, 0.6)),
-                            ambient=0.06, ks=0.3, shininess=20.0, noise=0.005, seed=201,
-                            description="torus, directional + point + ambient, Phong n=20"),
-    "area": CaptureDef("area", "sphere", (LightDef("area", 35, 20, 1.0, distance_radii=3.5, size_radii=0.8),),
-                       seed=103, description="sphere, one 3x3-sample area light + ambient, Phong n=32"),
+    "dir1": CaptureDef(
+        "dir1",
+        "sphere",
+        (LightDef("directional", 30, 20),),
+        seed=101,
+        suite_name="easy_sphere",
+        description="sphere, 1 directional + ambient, Phong n=32 (= data_synth easy_sphere)",
+    ),
+    "dir_point": CaptureDef(
+        "dir_point",
+        "torus",
+        (LightDef("directional", 35, 30), LightDef("point", 50, 150, 0.6)),
+        ambient=0.06,
+        ks=0.3,
+        shininess=20.0,
+        noise=0.005,
+        seed=201,
+        description="torus, directional + point + ambient, Phong n=20",
+    ),
+    "area": CaptureDef(
+        "area",
+        "sphere",
+        (LightDef("area", 35, 20, 1.0, distance_radii=3.5, size_radii=0.8),),
+        seed=103,
+        description="sphere, one 3x3-sample area light + ambient, Phong n=32",
+    ),
 }
 
 
@@ -352,8 +429,8 @@ def build_capture(name: str, size: int, *, source: str = "auto", lights: tuple[L
                   seed: int | None = None, ks: float | None = None) -> Capture:
     """The fixed capture ``name`` (a key of `CAPTURES`) at ``size`` x ``size`` pixels.
 
-    ``source``: ``"data_synth"``, ``"numpy"`` or ``"auto"`` (data_synth when it imports). ``lights``, ``seed``,
-    ``ks`` override the definition (the scaling benchmark varies them).
+    ``source``: ``"data_synth"``, ``"numpy"`` or ``"auto"`` (data_synth when it imports). ``lights``,
+    ``seed``, ``ks`` override the definition (the scaling benchmark varies them).
     """
     definition = CAPTURES[name]
     changes = {k: v for k, v in (("lights", lights), ("seed", seed), ("ks", ks)) if v is not None}
@@ -374,15 +451,31 @@ def _build_data_synth(definition: CaptureDef, size: int) -> Capture:
     if definition.suite_name is not None:
         spec = ds.get_spec(definition.suite_name).replace(size=size)
     else:
-        placements = tuple(ds.LightPlacement(d.kind, d.polar_degrees, d.azimuth_degrees, d.strength, d.distance_radii,
-                                             d.size_radii) for d in definition.lights)
+        placements = tuple(
+            ds.LightPlacement(
+                d.kind, d.polar_degrees, d.azimuth_degrees, d.strength, d.distance_radii, d.size_radii
+            )
+            for d in definition.lights
+        )
         spec = ds.CaptureSpec(f"bench_{definition.name}", definition.scene, lights=placements,
                               ambient=definition.ambient, ks=definition.ks, shininess=definition.shininess,
                               noise=definition.noise, size=size, seed=definition.seed)
     synth = ds.build(spec)
     pixels = tuple(_to_unit(image, synth.noise) for image in synth.images)
-    return Capture(definition.name, "data_synth", size, synth.mesh, synth.material, tuple(synth.cameras), pixels,
-                   synth.sensor, synth.noise, synth.rig, synth.shading, synth.specular_model)
+    return Capture(
+        definition.name,
+        "data_synth",
+        size,
+        synth.mesh,
+        synth.material,
+        tuple(synth.cameras),
+        pixels,
+        synth.sensor,
+        synth.noise,
+        synth.rig,
+        synth.shading,
+        synth.specular_model,
+    )
 
 
 def _to_unit(image: np.ndarray, noise: NoiseModel) -> np.ndarray:
@@ -401,9 +494,28 @@ def icosphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
     vertices = [np.array(v, np.float64) for v in ((-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p),
                                                   (0, 1, p), (0, -1, -p), (0, 1, -p), (p, 0, -1), (p, 0, 1),
                                                   (-p, 0, -1), (-p, 0, 1))]
-    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
-             (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11),
-             (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    faces = [
+        (0, 11, 5),
+        (0, 5, 1),
+        (0, 1, 7),
+        (0, 7, 10),
+        (0, 10, 11),
+        (1, 5, 9),
+        (5, 11, 4),
+        (11, 10, 2),
+        (10, 7, 6),
+        (7, 1, 8),
+        (3, 9, 4),
+        (3, 4, 2),
+        (3, 2, 6),
+        (3, 6, 8),
+        (3, 8, 9),
+        (4, 9, 5),
+        (2, 4, 11),
+        (6, 2, 10),
+        (8, 6, 7),
+        (9, 8, 1),
+    ]
     vertices = [v / np.linalg.norm(v) for v in vertices]
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
@@ -442,7 +554,9 @@ def torus_mesh(major: float = 0.7, minor: float = 0.3, major_sections: int = 64,
     index = np.arange(major_sections * minor_sections).reshape(major_sections, minor_sections)
     i0, j0 = index, np.roll(index, -1, axis=1)
     i1, j1 = np.roll(index, -1, axis=0), np.roll(np.roll(index, -1, axis=0), -1, axis=1)
-    faces = np.concatenate([np.stack([i0, i1, j1], -1).reshape(-1, 3), np.stack([i0, j1, j0], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([i0, i1, j1], -1).reshape(-1, 3), np.stack([i0, j1, j0], -1).reshape(-1, 3)]
+    )
     rotation = _rotation_x(-50.0)
     vertices = vertices.reshape(-1, 3) @ rotation.T
     normal = normal.reshape(-1, 3) @ rotation.T
@@ -469,7 +583,9 @@ def direction_at(axis, polar_degrees: float, azimuth_degrees: float = 0.0) -> np
     across = _unit(np.cross(helper, axis))
     up = np.cross(axis, across)
     polar, azimuth = math.radians(polar_degrees), math.radians(azimuth_degrees)
-    return _unit(math.cos(polar) * axis + math.sin(polar) * (math.cos(azimuth) * up + math.sin(azimuth) * across))
+    return _unit(
+        math.cos(polar) * axis + math.sin(polar) * (math.cos(azimuth) * up + math.sin(azimuth) * across)
+    )
 
 
 def _tint(rng: np.random.Generator, strength: float = 0.1) -> np.ndarray:
@@ -531,8 +647,18 @@ def _build_numpy(definition: CaptureDef, size: int, peak: float = 0.85) -> Captu
                    AmbientLight(rig.ambient.intensity * scale))
     clean = np.clip(np.asarray(lightfit.shade(gbuffer, rig, material, effects), np.float64), 0.0, 1.0)
     pixels = _apply_noise(clean, noise, noise_rng)
-    return Capture(definition.name, "numpy", size, mesh, material, (camera,), (pixels,), Sensor(1.0, srgb=True),
-                   noise, rig)
+    return Capture(
+        definition.name,
+        "numpy",
+        size,
+        mesh,
+        material,
+        (camera,),
+        (pixels,),
+        Sensor(1.0, srgb=True),
+        noise,
+        rig,
+    )
 
 
 # ------------------------------------------------------------------------------------------ fit pieces
@@ -540,9 +666,14 @@ def _build_numpy(definition: CaptureDef, size: int, peak: float = 0.85) -> Captu
 
 def effects_for(capture: Capture, *, shading: str | None = None, kinds=None) -> Effects:
     """The `Effects` `lightfit.fit_observations` derives for this capture (ambient fitted, ks known)."""
-    return Effects(light_kinds=tuple(kinds or capture.kinds), ambient=True,
-                   specular=bool(np.any(np.asarray(capture.material.ks) > 0)), specular_model=capture.specular_model,
-                   shading=shading or capture.shading, albedo=capture.mesh.albedo_source)
+    return Effects(
+        light_kinds=tuple(kinds or capture.kinds),
+        ambient=True,
+        specular=bool(np.any(np.asarray(capture.material.ks) > 0)),
+        specular_model=capture.specular_model,
+        shading=shading or capture.shading,
+        albedo=capture.mesh.albedo_source,
+    )
 
 
 def free_for(effects: Effects):
@@ -552,8 +683,16 @@ def free_for(effects: Effects):
 
 def build(capture: Capture, effects: Effects, pixel_fraction: float = 1.0, seed: int = 0):
     """`lightfit.build_problem` for the capture: rasterize once, compact, whiten by the noise model."""
-    problem, _ = lightfit.build_problem(capture.mesh, capture.guess, capture.observations(), effects,
-                                        capture.sensor, capture.noise, pixel_fraction=pixel_fraction, seed=seed)
+    problem, _ = lightfit.build_problem(
+        capture.mesh,
+        capture.guess,
+        capture.observations(),
+        effects,
+        capture.sensor,
+        capture.noise,
+        pixel_fraction=pixel_fraction,
+        seed=seed,
+    )
     return problem
 
 
@@ -569,8 +708,16 @@ def full_fit(capture: Capture, options, *, shading: str | None = None):
     re-weighting + covariance (`lightfit.fit_observations`). The true rig's lights are passed as templates
     (their *fixed* attributes only: point attenuation, area-light size/normal/samples); the material is
     `Capture.guess` (known reflectances, initial shininess `INITIAL_SHININESS`)."""
-    kwargs = dict(kinds=capture.kinds, sensor=capture.sensor, noise=capture.noise, ambient=True, fit_shininess=True,
-                  shading=shading or capture.shading, specular_model=capture.specular_model, options=options)
+    kwargs = dict(
+        kinds=capture.kinds,
+        sensor=capture.sensor,
+        noise=capture.noise,
+        ambient=True,
+        fit_shininess=True,
+        shading=shading or capture.shading,
+        specular_model=capture.specular_model,
+        options=options,
+    )
     if _accepts(lightfit.fit_observations, "templates"):
         return lightfit.fit_observations(capture.mesh, capture.guess, capture.observations(),
                                          templates=capture.rig.lights, **kwargs)
@@ -591,7 +738,9 @@ def fit_starts(problem, free, options, material: Material, templates=None) -> li
     if free.shininess and problem.effects.specular:
         for n in (8.0, 64.0, 512.0):
             if abs(float(material.shininess) - n) > 0.25 * n:
-                materials.append(eqx.tree_at(lambda m: m.shininess, material, jnp.asarray(n, material.kd.dtype)))
+                materials.append(
+                    eqx.tree_at(lambda m: m.shininess, material, jnp.asarray(n, material.kd.dtype))
+                )
     candidates = _initial.candidate_rigs(problem, free.kinds, count=options.n_candidates, seed=options.seed,
                                          templates=templates)
     return [(rig, mat) for rig, mat, _ in _initial.best_starts(problem, candidates, materials, free.ambient,
@@ -629,8 +778,15 @@ def _rotate_toward(direction: np.ndarray, degrees: float) -> np.ndarray:
     return math.cos(a) * d + math.sin(a) * e
 
 
-def perturbed_start(rig: LightRig, material: Material, center: np.ndarray, *, degrees: float = 10.0,
-                    intensity_factor: float = 1.25, shininess_factor: float = 1.5) -> tuple[LightRig, Material]:
+def perturbed_start(
+    rig: LightRig,
+    material: Material,
+    center: np.ndarray,
+    *,
+    degrees: float = 10.0,
+    intensity_factor: float = 1.25,
+    shininess_factor: float = 1.5,
+) -> tuple[LightRig, Material]:
     """A fixed, deterministic start near the truth: every light direction turned by ``degrees`` (point/area
     lights moved on their sphere about the object), intensities and ambient times ``intensity_factor`` /
     its inverse, shininess times ``shininess_factor``. For solver-only timings that should not depend on
@@ -638,8 +794,11 @@ def perturbed_start(rig: LightRig, material: Material, center: np.ndarray, *, de
     lights = []
     for light in rig.lights:
         if isinstance(light, DirectionalLight):
-            light = eqx.tree_at(lambda li: li.direction, light,
-                                jnp.asarray(_rotate_toward(np.asarray(light.direction), degrees), light.direction.dtype))
+            light = eqx.tree_at(
+                lambda li: li.direction,
+                light,
+                jnp.asarray(_rotate_toward(np.asarray(light.direction), degrees), light.direction.dtype),
+            )
         else:
             get = (lambda li: li.position) if isinstance(light, PointLight) else (lambda li: li.center)
             offset = np.asarray(get(light), np.float64) - center
@@ -681,11 +840,15 @@ def accuracy(rig: LightRig, material: Material, truth: LightRig, true_material: 
     for fitted, true in zip(rig.lights, truth.lights):
         angles.append(_angle_deg(_toward(fitted, center), _toward(true, center)))
         ti = np.asarray(true.intensity, np.float64)
-        intensity.append(float(np.linalg.norm(np.asarray(fitted.intensity, np.float64) - ti) / np.linalg.norm(ti)))
+        intensity.append(
+            float(np.linalg.norm(np.asarray(fitted.intensity, np.float64) - ti) / np.linalg.norm(ti))
+        )
         if not isinstance(true, DirectionalLight):
             get = (lambda li: li.position) if isinstance(true, PointLight) else (lambda li: li.center)
             tp = np.asarray(get(true), np.float64)
-            position.append(float(np.linalg.norm(np.asarray(get(fitted), np.float64) - tp) / np.linalg.norm(tp - center)))
+            position.append(
+                float(np.linalg.norm(np.asarray(get(fitted), np.float64) - tp) / np.linalg.norm(tp - center))
+            )
     out["dir_err_deg"] = max(angles) if angles else float("nan")
     out["intensity_rel_err"] = max(intensity) if intensity else float("nan")
     ta = np.asarray(truth.ambient.intensity, np.float64)
@@ -733,9 +896,13 @@ def _crb_ratios(rig, material, truth, true_material, center, crb) -> dict[str, f
     if bound:
         z.append((float(material.shininess) - float(true_material.shininess)) / bound)
     z_arr = np.asarray(z)
-    return {"err_over_crb": float(np.sqrt(np.mean(z_arr ** 2))) if z else float("nan"),
-            "dir_err_over_crb": max(dir_z) if dir_z else float("nan"),
-            "crb_dir_deg": (min(b for b in crb.direction_std_deg if b) if any(crb.direction_std_deg) else float("nan"))}
+    return {
+        "err_over_crb": float(np.sqrt(np.mean(z_arr**2))) if z else float("nan"),
+        "dir_err_over_crb": max(dir_z) if dir_z else float("nan"),
+        "crb_dir_deg": (
+            min(b for b in crb.direction_std_deg if b) if any(crb.direction_std_deg) else float("nan")
+        ),
+    }
 
 
 def crb_at_truth(capture: Capture, problem, free):
