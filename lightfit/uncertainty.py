@@ -39,7 +39,7 @@ class Covariance:
 
     Attributes:
         matrix: ``(p, p)`` covariance (pseudo-inverse on the identifiable subspace).
-        singular_values: of the whitened Jacobian, descending.
+        singular_values: of the column-equilibrated whitened Jacobian, descending.
         rank: numerical rank.
         unconstrained: ``(p,)`` bool, parameters that load mainly on the null space.
     """
@@ -64,20 +64,31 @@ class Covariance:
 
 
 def covariance_from_jacobian(jacobian: np.ndarray, *, scale: float = 1.0, rcond: float | None = None) -> Covariance:
-    """``scale * (J^T J)^+`` from the whitened Jacobian ``(N, p)`` via an SVD in float64."""
+    """``scale * (J^T J)^+`` from the whitened Jacobian ``(N, p)`` via an SVD in float64.
+
+    The rank is decided on the column-equilibrated Jacobian ``J D^-1`` (``D`` its column norms), so that what
+    counts as "not constrained" is a linear dependence between parameters, not a parameter measured in small
+    units: an intensity anchored at its floor (a log-parameter near zero) has a column ~1e-8 of the others and
+    fell below ``rcond`` in raw units, reported "not constrained" with an error bar of ~0, although the data
+    pin it to ``0 +- sigma``. Columns that are exactly zero (a light that reaches no pixel) stay in the null
+    space. ``singular_values`` are those of the equilibrated Jacobian.
+    """
     jacobian = np.asarray(jacobian)
     if rcond is None:
         rcond = RCOND.get(jacobian.dtype, 1e-9)
     jacobian = jacobian.astype(np.float64)
+    p = jacobian.shape[1]
     if not np.all(np.isfinite(jacobian)):
-        p = jacobian.shape[1]
         return Covariance(np.zeros((p, p)), np.zeros(p), 0, np.ones(p, bool))
-    _, s, vt = np.linalg.svd(jacobian, full_matrices=False)
+    norms = np.sqrt(np.sum(jacobian ** 2, axis=0))
+    seen = norms > 1e-30
+    column = np.where(seen, norms, 1.0)
+    _, s, vt = np.linalg.svd(jacobian / column, full_matrices=False)
     keep = s > rcond * (s[0] if len(s) and s[0] > 0 else 1.0)
     v_keep, v_null = vt[keep].T, vt[~keep].T
-    matrix = scale * (v_keep / s[keep] ** 2) @ v_keep.T
-    loading = np.sum(v_null ** 2, axis=1) if v_null.size else np.zeros(jacobian.shape[1])
-    return Covariance(matrix, s, int(keep.sum()), loading > NULL_LOADING)
+    matrix = scale * ((v_keep / s[keep] ** 2) @ v_keep.T) / np.outer(column, column)
+    loading = np.sum(v_null ** 2, axis=1) if v_null.size else np.zeros(p)
+    return Covariance(matrix, s, int(keep.sum()), (loading > NULL_LOADING) | ~seen)
 
 
 # Thresholds for the plain-words flags.
