@@ -35,6 +35,8 @@ _TRIM_QUANTILE = 0.9  # residuals above this quantile are treated as highlights 
 # Distances from the object center, in object radii, at which point and area light candidates are placed:
 # from just above the surface (1.1) to nearly directional (100).
 _DISTANCE_LADDER = (1.1, 1.5, 2.5, 5.0, 20.0, 100.0)
+# Lights after the first draw random directions; at the ladder's extremes most of those are useless.
+_SECONDARY_DISTANCES = (2.5, 5.0)
 
 
 def _lambertian_direction(problem: Problem, rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +140,9 @@ def candidate_rigs(problem: Problem, kinds: tuple[str, ...], *, count: int = 48,
         for index, kind in enumerate(kinds):
             # Light 0 tries the closed-form directions first; the rest of the grid is shuffled per light.
             pick = candidate if index == 0 else int(rng.integers(len(directions)))
-            distance = distances[candidate % len(distances)]
+            # Only light 0 walks the whole ladder (paired with its closed-form directions).
+            ladder = distances if index == 0 else tuple(factor * radius for factor in _SECONDARY_DISTANCES)
+            distance = ladder[candidate % len(ladder)]
             lights.append(_light_at(kind, directions[pick % len(directions)], distance, center, templates[index]))
         rigs.append(LightRig(lights, AmbientLight(1.0)))
     return rigs

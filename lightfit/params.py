@@ -5,13 +5,11 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 * directional light direction: ``normalize(d0 + a e1 + b e2)`` with ``(e1, e2)`` an orthonormal basis of the
   tangent plane at ``d0`` -- two degrees of freedom, no pole singularity, ``(a, b)`` in radians near 0;
 * point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene radius);
-* intensities (per light and ambient, per RGB channel): ``I0 + s0 * theta`` with ``s0 = max(|I0|, 1e-4 *
-  peak)`` (``peak`` the rig's largest intensity), so ``theta`` is a relative change. The map is linear, not
-  ``I0 * exp(theta)``: a light or ambient term whose true intensity is within the noise of zero (behind the
-  object, too dim, coinciding with another light, a dark background) must be able to reach zero and go
-  below it. Under a log map zero is infinitely far away: the cost flattens as ``I -> 0``, the solver crawls
-  and stops short of the minimum, and the error bar (``I * std(theta)``) collapses to nothing at the floor.
-  A slightly negative fitted intensity simply means "consistent with zero";
+* intensities (per light and ambient, per RGB channel): ``I0 * exp(theta)`` with ``I0`` floored at ``1e-4`` of
+  the rig's largest intensity, so intensities stay positive and ``theta`` is a relative change. Positivity
+  matters: with a linear map a multi-light fit can trade a negative light against a brighter one and settle in
+  a false minimum. The price is that an intensity that is truly zero (a light behind the object) sits at
+  ``theta -> -inf``; its column of the Jacobian then vanishes and `lightfit.uncertainty` flags it;
 * shininess: ``n = 1 + (n0 - 1) * exp(theta)``, so ``n >= 1``;
 * optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``.
 
@@ -35,7 +33,7 @@ from jaxtyping import Array, Float
 from lightfit.numerics import safe_normalize
 from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, InvalidSceneError, LightRig, Material, PointLight
 
-# An intensity's step scale is no smaller than this fraction of the brightest one (see `intensity_scales`).
+# Intensities are anchored no lower than this fraction of the brightest one (see `intensity_scales`).
 _INTENSITY_FLOOR = 1e-4
 # Shininess anchors keep n0 - 1 at least this large, for the same reason.
 _SHININESS_EXCESS_FLOOR = 1e-3
@@ -126,16 +124,18 @@ class Parameterization(eqx.Module):
     @classmethod
     def anchored(cls, rig: LightRig, material: Material, free: FreeParameters,
                  length_scale: float | Array) -> Parameterization:
-        """Anchor at ``rig``/``material``: normalizes directions and floors ``n - 1`` so that the shininess
-        log-parameter is finite. Intensities are kept as they are (any sign; see `intensity_scales`)."""
+        """Anchor at ``rig``/``material``: normalizes directions and floors intensities (at
+        `intensity_scales`) and ``n - 1`` so that every log-parameter is finite."""
         if rig.kinds != free.kinds:
             raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, the free parameters expect {free.kinds}")
+        light_floors, ambient_floor = intensity_scales(rig)
         lights = []
-        for light in rig.lights:
+        for light, floor in zip(rig.lights, light_floors):
+            light = eqx.tree_at(lambda li: li.intensity, light, floor)
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction))
             lights.append(light)
-        ambient = rig.ambient
+        ambient = AmbientLight(ambient_floor) if free.ambient else rig.ambient
         material = material
         if free.shininess:
             material = eqx.tree_at(lambda m: m.shininess, material,
@@ -163,9 +163,8 @@ class Parameterization(eqx.Module):
             offset += size
             return block
 
-        light_scales, ambient_scale = intensity_scales(self.anchor_rig)
         lights = []
-        for index, (light, basis, scale) in enumerate(zip(self.anchor_rig.lights, self.bases, light_scales)):
+        for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases)):
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction + take(2) @ basis))
             elif isinstance(light, PointLight):
@@ -173,11 +172,11 @@ class Parameterization(eqx.Module):
             elif isinstance(light, AreaLight):
                 light = eqx.tree_at(lambda li: li.center, light, light.center + self.length_scale * take(3))
             if self.free.held_intensity != index:
-                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity + scale * take(3))
+                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity * jnp.exp(take(3)))
             lights.append(light)
         ambient = self.anchor_rig.ambient
         if self.free.ambient:
-            ambient = AmbientLight(ambient.intensity + ambient_scale * take(3))
+            ambient = AmbientLight(ambient.intensity * jnp.exp(take(3)))
         material = self.anchor_material
         if self.free.shininess:
             n0 = material.shininess
@@ -193,8 +192,9 @@ class Parameterization(eqx.Module):
 
 
 def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
-    """Per light and for the ambient term, the ``(3,)`` intensity change of a unit step of ``theta``:
-    ``max(|I|, 1e-4 * peak)`` with ``peak`` the rig's largest intensity (1e-12 if all are zero)."""
+    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)`` (``peak``
+    the rig's largest intensity, 1e-12 if all are zero): the anchor value, and so the intensity change of a
+    unit step of the log-parameter there."""
     peak = jnp.max(jnp.abs(jnp.stack([light.intensity for light in rig.lights] + [rig.ambient.intensity])))
     floor = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
     return (tuple(jnp.maximum(jnp.abs(light.intensity), floor) for light in rig.lights),
