@@ -1,9 +1,8 @@
 """Uncertainty: covariance from the whitened Jacobian, the Cramér–Rao bound, and identifiability in words.
 
 At the solution the parameterization is re-anchored (``theta = 0`` there), so the covariance of ``theta`` is
-in local units: radians for direction tilts, relative units for intensities (`lightfit.params.intensity_scales`)
-and ``n - 1``, scene radii for positions. `lightfit.params.natural_units` turns their square roots into natural
-standard errors.
+in local units: radians for direction tilts, relative units for intensities and ``n - 1``, scene radii for
+positions. `lightfit.params.natural_units` turns their square roots into natural standard errors.
 
 With residuals whitened by the noise model, ``J^T J`` is the Fisher information and its (pseudo-)inverse the
 covariance; evaluated at the true parameters it is the Cramér–Rao bound. Without a noise model the residuals
@@ -97,6 +96,12 @@ _COINCIDENT_DEG = 3.0  # lights closer than this (seen from the object) "nearly 
 _LOOSE_SHININESS = 0.5  # relative standard error of n above which the highlight does not constrain it
 _HIGH_CORRELATION = 0.99
 _BAD_REDUCED_CHI2 = 2.0
+# A light whose RGB intensity is this close to zero (chi-square of the three channels against 0, their
+# 99.9% point under "the light is off") is "not detected".
+_UNDETECTED_CHI2 = 16.27
+# A point or area light whose distance from the object has a relative standard error above this "acts as a
+# directional light": its distance is not constrained.
+_LOOSE_DISTANCE = 0.5
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -133,6 +138,41 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values,
             flags.append(f"lights[{index}] ({light.kind}) lights none of the visible pixels (it is behind the "
                          "object): its direction and intensity are not constrained")
             explained.update(name for name in names if name.startswith(f"lights[{index}]."))
+    covariance = correlation * np.outer(std, std)
+    for index, light in enumerate(rig.lights):
+        if f"lights[{index}].intensity.r" not in names or f"lights[{index}].intensity.r" in explained:
+            continue
+        block = [names.index(f"lights[{index}].intensity.{c}") for c in "rgb"]
+        if all(constrained[k] for k in block):
+            intensity = values[block]
+            chi2 = float(intensity @ np.linalg.pinv(covariance[np.ix_(block, block)]) @ intensity)
+            if chi2 >= _UNDETECTED_CHI2:
+                continue
+            how = f"its intensity is consistent with zero (chi-square {chi2:.1f} against 0 for 3 channels)"
+        else:
+            how = "its intensity is not constrained"
+        where = "direction" if light.kind == "directional" else "position"
+        causes = "behind the object or too dim to detect"
+        if len(rig.lights) > 1:
+            causes += ", or it nearly coincides with another light that took its share"
+        flags.append(f"lights[{index}] ({light.kind}) is not detected: {how}, so its {where} is not "
+                     f"constrained (it may be {causes})")
+        explained.update(name for name in names if name.startswith(f"lights[{index}]."))
+    for index, light in enumerate(rig.lights):
+        if light.kind == "directional" or f"lights[{index}].position.x" in explained:
+            continue
+        block = [names.index(f"lights[{index}].position.{c}") for c in "xyz"]
+        offset = values[block] - np.asarray(center, np.float64)
+        distance = float(np.linalg.norm(offset))
+        radial = offset / max(distance, 1e-30)
+        radial_std = float(np.sqrt(max(radial @ covariance[np.ix_(block, block)] @ radial, 0.0)))
+        if not all(constrained[k] for k in block) or radial_std > _LOOSE_DISTANCE * distance:
+            detail = (f"radial standard error {radial_std:.3g}" if all(constrained[k] for k in block)
+                      else "the data carry no information on it")
+            flags.append(f"lights[{index}] ({light.kind}) is far from the object ({distance:.3g} world units "
+                         f"away, {detail}): its distance is not constrained, only its direction and its "
+                         "irradiance at the object (it acts as a directional light)")
+            explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     directions = [np.asarray(unit_direction_toward(light, center)) for light in rig.lights]
     for i in range(len(directions)):
         for j in range(i + 1, len(directions)):
@@ -145,8 +185,9 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values,
         k = names.index("material.shininess")
         relative = std[k] / max(values[k], 1e-12)
         if not constrained[k] or relative > _LOOSE_SHININESS:
-            flags.append(f"no highlight visible: shininess not constrained (n = {values[k]:.3g}, relative "
-                         f"standard error {relative:.2g})")
+            detail = (f"relative standard error {relative:.2g}" if constrained[k]
+                      else "the data carry no information on it")
+            flags.append(f"no highlight visible: shininess not constrained (n = {values[k]:.3g}, {detail})")
             explained.add("material.shininess")
     loose = [name for name, ok in zip(names, constrained) if not ok and name not in explained]
     if loose:
