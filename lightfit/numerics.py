@@ -87,8 +87,8 @@ def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..
     ``min(mean, upper)`` is the full well (the clean value cannot exceed full scale); clipping the noisy value
     at 0 raises the mean of dark pixels (to ``0.40 std`` at ``mean = 0``), and discarding readings at the top
     lowers the mean of pixels near full scale (to ``upper - 0.80 std`` at ``mean >= upper``). Far from both
-    ends it is ``mean``. Smooth and increasing in ``mean`` for every real ``mean`` (a negative ``mean``, from a
-    negative fitted intensity, tends to 0 with a non-zero slope). ``std = 0`` (or non-finite) gives
+    ends it is ``mean``. Smooth and increasing in ``mean`` for every real ``mean`` (a negative ``mean``
+    tends to 0 with a non-zero slope). ``std = 0`` (or non-finite) gives
     ``clip(mean, 0, upper)``. Finite values and gradients for every finite input.
     """
     x = jnp.minimum(jnp.asarray(mean), upper)

@@ -14,8 +14,8 @@ channel at the top code are dropped: a clipped value says only "at least this br
 
 **Clipping in the mean.** The camera clips its noisy reading at 0, and the pixels kept are those whose reading
 stayed below the top. With a noise model the residual therefore compares the photo with the mean of such a
-reading, `lightfit.numerics.clipped_normal_mean` of the model at the pixel's noise standard deviation, not with
-the model itself: in dark regions (a dim photo, a black background under a strong light) the clipped noise
+reading, `lightfit.numerics.clipped_normal_mean` of the model at the pixel's noise standard deviation, not
+with the model itself: in dark regions (a dim photo, a black background under a strong light) the clipped noise
 averages ``0.4 sigma`` above zero, and next to saturated regions the kept readings average below full scale;
 compared with the raw model both biased intensities by 2 to 4 standard errors. More than 5 standard deviations
 from 0 and from full scale the two agree to float precision.
