@@ -33,7 +33,8 @@ from jaxtyping import Array, Float
 from lightfit.numerics import safe_normalize
 from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, InvalidSceneError, LightRig, Material, PointLight
 
-# Intensities are anchored no lower than this fraction of the brightest one (see `intensity_scales`).
+# Intensities are anchored no lower than this fraction of the brightest one of the same units
+# (see `intensity_scales`).
 _INTENSITY_FLOOR = 1e-4
 # Shininess anchors keep n0 - 1 at least this large, for the same reason.
 _SHININESS_EXCESS_FLOOR = 1e-3
@@ -192,13 +193,22 @@ class Parameterization(eqx.Module):
 
 
 def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
-    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)`` (``peak``
-    the rig's largest intensity, 1e-12 if all are zero): the anchor value, and so the intensity change of a
-    unit step of the log-parameter there."""
-    peak = jnp.max(jnp.abs(jnp.stack([light.intensity for light in rig.lights] + [rig.ambient.intensity])))
-    floor = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
-    return (tuple(jnp.maximum(jnp.abs(light.intensity), floor) for light in rig.lights),
-            jnp.maximum(jnp.abs(rig.ambient.intensity), floor))
+    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)``: the anchor
+    value, and so the intensity change of a unit step of the log-parameter there.
+
+    ``peak`` is the largest intensity *in the same units* (1e-12 if all are zero): ambient and directional
+    lights are irradiances, a point light's intensity is an irradiance times distance squared and an area
+    light's a radiance, so one peak across kinds would be meaningless. (It was: a point light 1000 radii away
+    has intensity ~1e6, which floored the ambient term at ~100, 2000 times the true value, and the fit ended
+    with a reduced chi-square of 14000.)"""
+    units = {"directional": "irradiance", "point": "point", "area": "area"}
+    terms = [(units[light.kind], light.intensity) for light in rig.lights] + [("irradiance", rig.ambient.intensity)]
+    floors = {}
+    for unit in {unit for unit, _ in terms}:
+        peak = jnp.max(jnp.abs(jnp.stack([intensity for u, intensity in terms if u == unit])))
+        floors[unit] = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
+    floored = [jnp.maximum(jnp.abs(intensity), floors[unit]) for unit, intensity in terms]
+    return tuple(floored[:-1]), floored[-1]
 
 
 def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale: float
