@@ -204,7 +204,7 @@ def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Floa
     units = {"directional": "irradiance", "point": "point", "area": "area"}
     terms = [(units[light.kind], light.intensity) for light in rig.lights] + [("irradiance", rig.ambient.intensity)]
     floors = {}
-    for unit in {unit for unit, _ in terms}:
+    for unit in sorted({unit for unit, _ in terms}):  # a fixed trace order
         peak = jnp.max(jnp.abs(jnp.stack([intensity for u, intensity in terms if u == unit])))
         floors[unit] = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
     floored = [jnp.maximum(jnp.abs(intensity), floors[unit]) for unit, intensity in terms]
