@@ -490,33 +490,11 @@ def _to_unit(image: np.ndarray, noise: NoiseModel) -> np.ndarray:
 def icosphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Unit icosphere by repeated 4-way splitting (``subdivisions=4``: 2562 vertices, 5120 faces, like
     ``trimesh.creation.icosphere``); faces counter-clockwise seen from outside."""
-    p = (1.0 + 5.0 ** 0.5) / 2.0
-    vertices = [np.array(v, np.float64) for v in ((-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p),
-                                                  (0, 1, p), (0, -1, -p), (0, 1, -p), (p, 0, -1), (p, 0, 1),
-                                                  (-p, 0, -1), (-p, 0, 1))]
-    faces = [
-        (0, 11, 5),
-        (0, 5, 1),
-        (0, 1, 7),
-        (0, 7, 10),
-        (0, 10, 11),
-        (1, 5, 9),
-        (5, 11, 4),
-        (11, 10, 2),
-        (10, 7, 6),
-        (7, 1, 8),
-        (3, 9, 4),
-        (3, 4, 2),
-        (3, 2, 6),
-        (3, 6, 8),
-        (3, 8, 9),
-        (4, 9, 5),
-        (2, 4, 11),
-        (6, 2, 10),
-        (8, 6, 7),
-        (9, 8, 1),
-    ]
-    vertices = [v / np.linalg.norm(v) for v in vertices]
+    from benchmarks.forward import icosahedron  # the one copy of the 12 vertices and 20 faces
+
+    base_vertices, base_faces = icosahedron()
+    vertices = list(base_vertices)
+    faces = [tuple(int(i) for i in face) for face in base_faces]
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
 

@@ -1227,17 +1227,23 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                              shading=shading, specular_model=specular_model, cameras_format=cameras_format,
                              mesh_file=mesh_file, name=name, truth=truth,
                              suffix=_image_suffix(noise.bit_depth, float_suffix))
-        if root.exists():
-            trash = root.with_name(f".{root.name}.old-{os.getpid()}")
-            os.replace(root, trash)
-            os.replace(staging, root)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(staging, root)
+        replace_folder(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return root
+
+
+def replace_folder(staging: Path, target: Path) -> None:
+    """Put the completed folder ``staging`` at ``target`` by renames, replacing an existing ``target``: the old
+    folder is moved aside first and deleted only once the new one is in place, so ``target`` is never partial."""
+    if target.exists():
+        trash = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=target.parent))
+        os.replace(target, trash / target.name)
+        os.replace(staging, target)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(staging, target)
 
 
 def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,

@@ -431,19 +431,15 @@ def _check_target(target: Path, overwrite: bool) -> None:
 def _publish(target: Path, overwrite: bool, write: Callable[[Path], None]) -> Path:
     """Assemble a folder with ``write(staging)`` in a hidden temporary sibling, then rename it to ``target``
     (replacing an existing output only with ``overwrite``). Nothing partial is ever left at ``target``."""
+    from lightfit.capture import replace_folder
+
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
     try:
         os.chmod(staging, 0o777 & ~_umask())
         write(staging)
         _check_target(target, overwrite)
-        if target.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=target.parent))
-            os.replace(target, trash / target.name)
-            os.replace(staging, target)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(staging, target)
+        replace_folder(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
