@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,9 +97,9 @@ _COINCIDENT_DEG = 3.0  # lights closer than this (seen from the object) "nearly 
 _LOOSE_SHININESS = 0.5  # relative standard error of n above which the highlight does not constrain it
 _HIGH_CORRELATION = 0.99
 _BAD_REDUCED_CHI2 = 2.0
-# A light whose RGB intensity is this close to zero (chi-square of the three channels against 0, their
-# 99.9% point under "the light is off") is "not detected".
-_UNDETECTED_CHI2 = 16.27
+# A light is "not detected" when switching it off raises chi-square by less than this: the 99.9% point of
+# chi-square with 6 degrees of freedom (its 3 intensities and up to 3 geometry parameters vanish with it).
+_UNDETECTED_DELTA_CHI2 = 22.46
 # A point or area light whose distance from the object has a relative standard error above this "acts as a
 # directional light": its distance is not constrained.
 _LOOSE_DISTANCE = 0.5
@@ -128,8 +129,23 @@ def _direction_std(names, std, free: FreeParameters) -> tuple[float | None, ...]
     return tuple(out)
 
 
-def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values, std, constrained,
-           correlation, reduced_chi2) -> tuple[str, ...]:
+def _intensity_correlation(names, correlation, i: int, j: int) -> float:
+    """The largest (least negative) per-channel correlation between the intensities of lights ``i`` and ``j``
+    (0 if either intensity is not fitted)."""
+    pairs = [(f"lights[{i}].intensity.{c}", f"lights[{j}].intensity.{c}") for c in "rgb"]
+    if not all(a in names and b in names for a, b in pairs):
+        return 0.0
+    return max(float(correlation[names.index(a), names.index(b)]) for a, b in pairs)
+
+
+def _chi2(problem: Problem, free: FreeParameters, rig: LightRig, material: Material) -> float:
+    """Plain (not robustified) chi-square of ``rig``/``material``, through the compiled residual Jacobian."""
+    r, _ = _local_jacobian(problem, Parameterization.anchored(rig, material, free, problem.length_scale), None, 0.0)
+    return float(np.sum(np.asarray(r, np.float64) ** 2))
+
+
+def _flags(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, names, values, std,
+           constrained, correlation, reduced_chi2) -> tuple[str, ...]:
     flags = []
     explained = set()
     center = jnp.mean(problem.gbuffer.vertex_surface.position, axis=0)
@@ -139,24 +155,26 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values,
                          "object): its direction and intensity are not constrained")
             explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     covariance = correlation * np.outer(std, std)
+    chi2_on = None
     for index, light in enumerate(rig.lights):
-        if f"lights[{index}].intensity.r" not in names or f"lights[{index}].intensity.r" in explained:
+        if free.held_intensity == index or f"lights[{index}].intensity.r" in explained:
             continue
-        block = [names.index(f"lights[{index}].intensity.{c}") for c in "rgb"]
-        if all(constrained[k] for k in block):
-            intensity = values[block]
-            chi2 = float(intensity @ np.linalg.pinv(covariance[np.ix_(block, block)]) @ intensity)
-            if chi2 >= _UNDETECTED_CHI2:
-                continue
-            how = f"its intensity is consistent with zero (chi-square {chi2:.1f} against 0 for 3 channels)"
-        else:
-            how = "its intensity is not constrained"
+        # Likelihood ratio for "this light is off" (unweighted residuals: in units of the reduced chi-square).
+        # Not the intensity's own error bar: a point light far away has an intensity error bar as large as
+        # its value (intensity trades against distance) while it lights the whole object.
+        if chi2_on is None:
+            chi2_on = _chi2(problem, free, rig, material)
+        off = LightRig([eqx.tree_at(lambda li: li.intensity, li, jnp.zeros_like(li.intensity)) if i == index
+                        else li for i, li in enumerate(rig.lights)], rig.ambient)
+        delta = (_chi2(problem, free, off, material) - chi2_on) / (1.0 if problem.noise_known else reduced_chi2)
+        if delta >= _UNDETECTED_DELTA_CHI2:
+            continue
         where = "direction" if light.kind == "directional" else "position"
         causes = "behind the object or too dim to detect"
         if len(rig.lights) > 1:
             causes += ", or it nearly coincides with another light that took its share"
-        flags.append(f"lights[{index}] ({light.kind}) is not detected: {how}, so its {where} is not "
-                     f"constrained (it may be {causes})")
+        flags.append(f"lights[{index}] ({light.kind}) is not detected: switching it off raises chi-square by "
+                     f"only {delta:.3g}, so its intensity and {where} are not constrained (it may be {causes})")
         explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     for index, light in enumerate(rig.lights):
         if light.kind == "directional" or f"lights[{index}].position.x" in explained:
@@ -166,9 +184,18 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values,
         distance = float(np.linalg.norm(offset))
         radial = offset / max(distance, 1e-30)
         radial_std = float(np.sqrt(max(radial @ covariance[np.ix_(block, block)] @ radial, 0.0)))
-        if not all(constrained[k] for k in block) or radial_std > _LOOSE_DISTANCE * distance:
-            detail = (f"radial standard error {radial_std:.3g}" if all(constrained[k] for k in block)
-                      else "the data carry no information on it")
+        # The signature of "only I / d^2 is seen": the distance trades against the intensity. A linearized error
+        # bar alone misses it (the likelihood has a flat tail toward infinity that a quadratic cannot show).
+        rho = 0.0
+        if f"lights[{index}].intensity.r" in names and radial_std > 0:
+            for c in "rgb":
+                k = names.index(f"lights[{index}].intensity.{c}")
+                if std[k] > 0:
+                    rho = max(rho, abs(float(radial @ covariance[block, k])) / (radial_std * std[k]))
+        if not all(constrained[k] for k in block) or radial_std > _LOOSE_DISTANCE * distance \
+                or rho > _HIGH_CORRELATION:
+            detail = (f"radial standard error {radial_std:.3g}, correlation with its intensity {rho:.3f}"
+                      if all(constrained[k] for k in block) else "the data carry no information on it")
             flags.append(f"lights[{index}] ({light.kind}) is far from the object ({distance:.3g} world units "
                          f"away, {detail}): its distance is not constrained, only its direction and its "
                          "irradiance at the object (it acts as a directional light)")
@@ -177,9 +204,13 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, names, values,
     for i in range(len(directions)):
         for j in range(i + 1, len(directions)):
             angle = np.degrees(np.arccos(np.clip(directions[i] @ directions[j], -1.0, 1.0)))
-            if angle < _COINCIDENT_DEG:
-                flags.append(f"lights[{i}] and lights[{j}] nearly coincide ({angle:.2f} deg apart): only their "
-                             "combined intensity is constrained, not the split")
+            # Seen by the data: their intensities trade one for one in every channel. The fitted angle alone misses
+            # lights 1 degree apart when the fit parks one of them a few degrees off at a small intensity.
+            rho = _intensity_correlation(names, correlation, i, j)
+            if angle < _COINCIDENT_DEG or rho < -_HIGH_CORRELATION:
+                flags.append(f"lights[{i}] and lights[{j}] nearly coincide ({angle:.2f} deg apart in the fit, "
+                             f"intensities correlated {rho:+.3f}): only their combined intensity is constrained, "
+                             "not the split")
                 explained.update(name for name in names if name.startswith((f"lights[{i}].", f"lights[{j}].")))
     if free.shininess:
         k = names.index("material.shininess")
@@ -226,7 +257,7 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     correlation = covariance.correlation
     status, success = status_text(status_index)
     if finite and np.all(np.isfinite(values)):
-        flags = _flags(problem, free, rig, names, values, std, constrained, correlation, reduced)
+        flags = _flags(problem, free, rig, material, names, values, std, constrained, correlation, reduced)
     else:
         # Keep the result free of NaN/Inf: zeros with a status and a flag that say what happened.
         status, success = "non-finite values met", False
