@@ -41,9 +41,10 @@ from lightfit.fit import (
     prepare,
 )
 from lightfit.params import FreeParameters, Parameterization
-from lightfit.problem import Problem, build_problem
+from lightfit.problem import Problem, build_problem, model_values
 from lightfit.result import FitResult
 from lightfit.scene import LightRig
+from lightfit.sensor import NoiseModel
 from lightfit.uncertainty import assess
 
 # Pixel counts are padded to a multiple of this, so captures of similar size share a compiled program.
@@ -100,6 +101,20 @@ def solve_many(problems: Problem, params: Parameterization, options: FitOptions)
     return jax.vmap(_solve_scaled, in_axes=(0, 0, None))(problems, params, options)
 
 
+def _solve_group(problems: list[Problem], anchors: list[Parameterization], size: int, options: FitOptions,
+                 devices) -> tuple:
+    """Pad, stack (filling up to a multiple of the device count), shard and solve one group; host arrays of
+    the real members only."""
+    batch = [pad_pixels(problem, size) for problem in problems]
+    params = list(anchors)
+    filler = (-len(batch)) % len(devices) if len(devices) > 1 else 0  # an even split across devices
+    batch += [batch[0]] * filler
+    params += [params[0]] * filler
+    sharding = batch_sharding(len(batch), devices)
+    out = solve_many(shard_batch(stack(batch), sharding), shard_batch(stack(params), sharding), options)
+    return tuple(jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(problems)], item) for item in jax.device_get(out))
+
+
 def batch_sharding(batch_size: int, devices=None) -> NamedSharding | None:
     """A sharding of the leading (batch) axis over ``devices`` (default: all local devices), or ``None``
     with a single device or a batch that does not divide evenly."""
@@ -148,7 +163,8 @@ def initial_anchor(problem: Problem, free: FreeParameters, options: FitOptions,
 
 def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameters], *,
               options: FitOptions = FitOptions(), initial_rigs: list[LightRig | None] | None = None,
-              devices=None, assess_results: bool = True, progress=None) -> tuple[list[FitResult | None], BatchStats]:
+              devices=None, assess_results: bool = True, progress=None,
+              noises: list[NoiseModel | None] | None = None) -> tuple[list[FitResult | None], BatchStats]:
     """Fit many independent problems, grouped by static shape, each group one vmapped solve.
 
     Args:
@@ -159,12 +175,16 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
         devices: devices to shard each group's batch axis over (default all local devices).
         assess_results: compute covariance and flags per member (skip for pure throughput).
         progress: optional ``callback(done, total)`` after each member is assessed.
+        noises: per-problem noise models; with shot noise (and ``options.reweight``) the weights are recomputed
+            at each member's fitted model and the group is solved again, as `lightfit.fit_problem` does.
 
     Returns:
         Results in input order (``None`` for members not assessed) and `BatchStats`.
     """
     count = len(problems)
+    problems = list(problems)
     frees = list(free) if isinstance(free, (list, tuple)) else [free] * count
+    noises = list(noises) if noises is not None else [None] * count
     initial_rigs = list(initial_rigs) if initial_rigs is not None else [None] * count
     devices = jax.local_devices() if devices is None else list(devices)
 
@@ -181,16 +201,22 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
     start = time.perf_counter()
     for members in groups.values():
         size = padded_size(max(problems[i].num_pixels for i in members))
-        batch = [pad_pixels(problems[i], size) for i in members]
-        params = [anchors[i] for i in members]
         real_pixels += sum(problems[i].num_pixels for i in members)
         padded_pixels += size * len(members)
-        filler = (-len(batch)) % len(devices) if len(devices) > 1 else 0  # even split across devices
-        batch += [batch[0]] * filler
-        params += [params[0]] * filler
-        sharding = batch_sharding(len(batch), devices)
-        out = solve_many(shard_batch(stack(batch), sharding), shard_batch(stack(params), sharding), options)
-        out = jax.device_get(out)
+        out = _solve_group([problems[i] for i in members], [anchors[i] for i in members], size, options, devices)
+        reweight = [i for i in members if options.reweight and noises[i] is not None and noises[i].gain > 0]
+        if reweight:  # shot noise depends on the signal: weights from the fitted model, then solve again
+            steps_before = {i: int(out[4][members.index(i)]) for i in members}
+            anchors_again = []
+            for position, index in enumerate(members):
+                param = jax.tree_util.tree_map(jnp.asarray, unstack(out[0], position))
+                rig, material = param.unpack(jnp.asarray(out[1][position]))
+                if index in reweight:
+                    model = model_values(problems[index], rig, material)
+                    problems[index] = problems[index].with_weights(1.0 / jnp.sqrt(noises[index].linear_variance(model)))
+                anchors_again.append(Parameterization.anchored(rig, material, frees[index], problems[index].length_scale))
+            out = _solve_group([problems[i] for i in members], anchors_again, size, options, devices)
+            out = out[:4] + (out[4] + np.asarray([steps_before[i] for i in members]),)
         for position, index in enumerate(members):
             solved[index] = tuple(unstack(item, position) for item in out)
     solve_s = time.perf_counter() - start
@@ -223,7 +249,8 @@ def fit_per_image(capture, settings: dict, *, options: FitOptions = FitOptions()
                               pixel_fraction=options.pixel_fraction, seed=options.seed)[0]
                 for observation in capture_observations(capture)]
     initial_rigs = [settings["initial_rig"]] * len(problems)
-    results, _ = fit_batch(problems, free, options=options, initial_rigs=initial_rigs)
+    results, _ = fit_batch(problems, free, options=options, initial_rigs=initial_rigs,
+                           noises=[noise] * len(problems))
     return [dataclasses.replace(result, held=held + result.held) for result in results]
 
 
@@ -232,7 +259,7 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), de
     """Fit many captures, one shared rig each, batched by static shape. A capture that cannot be set up
     (bad input) yields its exception in its place; the others are still fitted."""
     outcomes: list[FitResult | Exception | None] = [None] * len(captures)
-    problems, frees, helds, rigs, positions = [], [], [], [], []
+    problems, frees, helds, rigs, noises, positions = [], [], [], [], [], []
     for position, capture in enumerate(captures):
         try:
             settings = capture_settings(capture, kinds)
@@ -247,10 +274,11 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), de
         frees.append(free)
         helds.append(held)
         rigs.append(settings["initial_rig"])
+        noises.append(capture_noise(capture))
         positions.append(position)
     if problems:
         results, _ = fit_batch(problems, frees, options=options, initial_rigs=rigs, devices=devices,
-                               progress=progress)
+                               progress=progress, noises=noises)
         for position, held, result in zip(positions, helds, results):
             outcomes[position] = dataclasses.replace(result, held=held + result.held)
     return outcomes

@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="one rig shared by all images of a capture (default)")
     mode.add_argument("--per-image", dest="per_image", action="store_true",
                       help="an independent fit per image, written to OUT/<capture>/<image name>/")
+    fit.add_argument("--batch", action="store_true",
+                     help="solve all captures together: one vmapped program per group of equal shape (faster "
+                          "for many similar captures; no cost history)")
     fit.add_argument("--json", action="store_true", help="print one JSON object per result per line")
     fit.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
                      help=f"write {FIT_FIGURE} and {CONVERGENCE_FIGURE} (default: yes)")
@@ -295,7 +298,14 @@ class _Console:
             yield _NoProgress()
             return
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            SpinnerColumn,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                             TimeElapsedColumn(), console=Console(), transient=True)
@@ -456,6 +466,7 @@ class FitSettings:
     out: Path
     rig: tuple[str, ...] | None = None
     per_image: bool = False
+    batch: bool = False
     plots: bool = True
     overwrite: bool = False
     precision: str = "f32"
@@ -471,7 +482,8 @@ class FitSettings:
     def from_args(cls, args, out: Path) -> FitSettings:
         robust = getattr(args, "robust", "none")
         return cls(out=out, rig=parse_rig(args.rig) if getattr(args, "rig", None) is not None else None,
-                   per_image=getattr(args, "per_image", False), plots=args.plots, overwrite=args.overwrite,
+                   per_image=getattr(args, "per_image", False), batch=getattr(args, "batch", False),
+                   plots=args.plots, overwrite=args.overwrite,
                    precision=args.precision, solver=getattr(args, "solver", "lm"),
                    linear_solver=getattr(args, "linear_solver", "cholesky"),
                    max_steps=getattr(args, "max_steps", 100), starts=getattr(args, "starts", 4),
@@ -624,8 +636,20 @@ def _write_result_folder(folder: Path, capture, result, views, extra: dict, repo
     return data
 
 
-def fit_capture(path: Path, name: str, settings: FitSettings, console: _Console) -> Outcome:
-    """Read, fit and write one capture; never raises for bad input or a failed fit (see `Outcome`)."""
+@dataclasses.dataclass
+class Prefit:
+    """A capture already read and fitted as part of a ``--batch`` solve (the result, or the setup error)."""
+
+    capture: Any
+    fitted: Any
+    read_s: float
+    fit_s: float
+
+
+def fit_capture(path: Path, name: str, settings: FitSettings, console: _Console,
+                prefit: Prefit | None = None) -> Outcome:
+    """Read, fit and write one capture (or only write, given a `Prefit`); never raises for bad input or a
+    failed fit (see `Outcome`)."""
     import lightfit
     from lightfit.capture import CaptureError, read_capture
     from lightfit.scene import InvalidSceneError
@@ -642,21 +666,26 @@ def fit_capture(path: Path, name: str, settings: FitSettings, console: _Console)
         _check_target(target, settings.overwrite)
     except OutputExists as error:
         return finish("invalid", str(error))
-    try:
-        capture = read_capture(path)
-    except CaptureError as error:
-        return finish("invalid", str(error), error)
-    read_s = time.perf_counter() - start
+    if prefit is None:
+        try:
+            capture = read_capture(path)
+        except CaptureError as error:
+            return finish("invalid", str(error), error)
+        read_s = time.perf_counter() - start
+        kinds = settings.rig if settings.rig is not None else capture.rig_kinds
+        fit_start = time.perf_counter()
+        try:
+            fitted = lightfit.fit(capture, kinds=kinds, options=settings.options(), per_image=settings.per_image)
+        except Exception as error:  # noqa: BLE001 - reported below; the batch goes on
+            fitted = error
+        fit_s = time.perf_counter() - fit_start
+    else:
+        capture, fitted, read_s, fit_s = prefit.capture, prefit.fitted, prefit.read_s, prefit.fit_s
+    if isinstance(fitted, (CaptureError, InvalidSceneError)):
+        return finish("invalid", f"{path}: {fitted}", fitted)
+    if isinstance(fitted, Exception):  # a failed fit is reported and the batch goes on
+        return finish("failed", f"{path}: the fit failed: {type(fitted).__name__}: {fitted}", fitted)
     truth = _read_truth(path, console)
-    kinds = settings.rig if settings.rig is not None else capture.rig_kinds
-    fit_start = time.perf_counter()
-    try:
-        fitted = lightfit.fit(capture, kinds=kinds, options=settings.options(), per_image=settings.per_image)
-    except (CaptureError, InvalidSceneError) as error:
-        return finish("invalid", f"{path}: {error}", error)
-    except Exception as error:  # noqa: BLE001 - a failed fit is reported and the batch goes on
-        return finish("failed", f"{path}: the fit failed: {type(error).__name__}: {error}", error)
-    fit_s = time.perf_counter() - fit_start
     if settings.per_image:
         pairs = list(zip(capture.views, fitted))
     else:
@@ -744,15 +773,48 @@ def _print_summary(outcomes: Sequence[Outcome], console: _Console) -> None:
     console.out("\n".join(lines))
 
 
+def _solve_together(dirs: Sequence[Path], names: Sequence[str], settings: FitSettings,
+                    console: _Console) -> dict[int, Prefit]:
+    """``--batch``: read every capture, then fit all readable ones in one `lightfit.fit_captures` call
+    (vmapped groups of equal shape). Unreadable or existing outputs are left to `fit_capture` to report."""
+    import lightfit
+    from lightfit.capture import CaptureError, read_capture
+
+    read: dict[int, tuple[Any, float]] = {}
+    with console.progress(len(dirs), "reading") as progress:
+        for index, (path, name) in enumerate(zip(dirs, names)):
+            progress.step(f"reading {name}")
+            start = time.perf_counter()
+            try:
+                _check_target(settings.out / name, settings.overwrite)
+                read[index] = (read_capture(Path(path)), time.perf_counter() - start)
+            except (CaptureError, OutputExists):
+                pass  # fit_capture reads it again and reports the error in batch order
+            progress.advance()
+    order = sorted(read)
+    if not order:
+        return {}
+    start = time.perf_counter()
+    with console.progress(1, "fitting") as progress:
+        progress.step(f"fitting {len(order)} captures as one batch")
+        fitted = lightfit.fit_captures([read[i][0] for i in order], kinds=settings.rig,
+                                       options=settings.options())
+        progress.advance()
+    share = (time.perf_counter() - start) / len(order)
+    return {i: Prefit(read[i][0], result, read[i][1], share) for i, result in zip(order, fitted)}
+
+
 def fit_batch(dirs: Sequence[Path], settings: FitSettings, console: _Console,
               names: Sequence[str] | None = None) -> list[Outcome]:
-    """Fit every capture of ``dirs``; each bad or failing one is reported and the others go on."""
+    """Fit every capture of ``dirs``; each bad or failing one is reported and the others go on. With
+    ``settings.batch`` the captures are solved together (one vmapped program per group of equal shape)."""
     names = _output_names(dirs) if names is None else list(names)
+    prefits = _solve_together(dirs, names, settings, console) if settings.batch else {}
     outcomes = []
     with console.progress(len(dirs), "fitting") as progress:
         for number, (path, name) in enumerate(zip(dirs, names), start=1):
-            progress.step(f"fitting {name} ({number}/{len(dirs)})")
-            outcome = fit_capture(Path(path), name, settings, console)
+            progress.step(f"{'writing' if prefits else 'fitting'} {name} ({number}/{len(dirs)})")
+            outcome = fit_capture(Path(path), name, settings, console, prefits.get(number - 1))
             if console.json_lines and outcome.state in ("invalid", "failed"):
                 console.json({"capture": os.path.abspath(path), "name": name, "status": "error",
                               "success": False, "error": outcome.message})
@@ -773,6 +835,9 @@ def _prepare_out(out: Path) -> None:
 def _run_fit(args, console: _Console) -> int:
     settings = FitSettings.from_args(args, args.out)
     settings.options()  # bad option combinations are usage errors, before anything is read
+    if settings.batch and settings.per_image:
+        raise UsageError("--batch and --per-image cannot be combined (--per-image already solves a capture's "
+                         "images as one batch)")
     _prepare_out(args.out)
     outcomes = fit_batch(args.dirs, settings, console)
     _print_summary(outcomes, console)
@@ -787,9 +852,8 @@ def _run_fit(args, console: _Console) -> int:
 
 
 def _run_render(args, console: _Console) -> int:
-    import numpy as np
-
     import cv2
+    import numpy as np
 
     from lightfit.capture import CaptureError, float_image_suffix, read_capture, read_truth, write_image
     from lightfit.effects import Effects

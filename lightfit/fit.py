@@ -32,10 +32,9 @@ from lightfit.effects import Effects
 from lightfit.params import FreeParameters, Parameterization
 from lightfit.problem import ROBUST_LOSSES, Observation, Problem, build_problem, model_values, residuals
 from lightfit.result import FitResult, status_index
-from lightfit.uncertainty import assess
 from lightfit.scene import LIGHT_KINDS, AmbientLight, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor
-from lightfit.shading import shade
+from lightfit.uncertainty import assess
 
 SolverName = Literal["lm", "gn", "dogleg", "bfgs"]
 SOLVERS = ("lm", "gn", "dogleg", "bfgs")

@@ -31,7 +31,15 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from lightfit.numerics import safe_normalize
-from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, InvalidSceneError, LightRig, Material, PointLight
+from lightfit.scene import (
+    AmbientLight,
+    AreaLight,
+    DirectionalLight,
+    InvalidSceneError,
+    LightRig,
+    Material,
+    PointLight,
+)
 
 # Intensities are anchored no lower than this fraction of the brightest one of the same units
 # (see `intensity_scales`).

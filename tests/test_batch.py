@@ -76,7 +76,6 @@ def test_padding_pixels_carry_no_weight(problems):
 def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
     """In a batch of captures, one whose photo is corrupt (NaN) reports an error in its place; the others fit."""
     from data_synth.suite import get_spec, write_spec
-
     from lightfit.capture import read_capture
 
     spec = get_spec("easy_sphere").replace(size=48)

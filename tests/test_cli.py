@@ -521,3 +521,23 @@ def test_readme_first_command_recovers_the_truth(readme_command):
     assert np.degrees(np.arccos(np.clip(direction @ expected, -1, 1))) < 1.0
     np.testing.assert_allclose(fitted["intensity"], np.asarray(true.intensity, np.float64), rtol=0.03)
     assert "vs truth: direction error" in (folder / "report.txt").read_text()
+
+
+def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsys):
+    """--batch: the good captures are solved as one vmapped group and agree with separate fits (to a tenth of a
+    standard error); a bad capture among them is still reported on its own line (exit 2)."""
+    first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
+    bad = bad_captures["missing-mesh"] if "missing-mesh" in bad_captures else next(iter(bad_captures.values()))
+    out = tmp_path / "out"
+    assert cli.main(["fit", str(first), str(bad), str(second), "--batch", "--out", str(out), "--no-plots"]) == 2
+    assert len(_error_lines(capsys.readouterr().err)) == 1
+    separate = tmp_path / "separate"
+    assert cli.main(["fit", str(first), "--out", str(separate), "--no-plots"]) == 0
+    reference = _result(separate, "first")
+    for name in ("first", "second"):
+        data = _result(out, name)
+        assert data["success"] is True
+        for key, entry in data["parameters"].items():
+            expected = reference["parameters"][key]
+            assert abs(entry["value"] - expected["value"]) <= 0.1 * expected["std"] + 1e-6, key
+    assert cli.main(["fit", str(first), "--batch", "--per-image", "--out", str(tmp_path / "x")]) == 2
