@@ -24,7 +24,7 @@ from lightfit.init import lit_fraction, unit_direction_toward
 from lightfit.params import FreeParameters, Parameterization, natural_units
 from lightfit.problem import Problem, model_values, residuals
 from lightfit.result import FitResult, status_text
-from lightfit.scene import DirectionalLight, LightRig, Material
+from lightfit.scene import LightRig, Material
 from lightfit.sensor import NoiseModel
 
 # Singular values of the whitened Jacobian below this fraction of the largest span the null space.
