@@ -9,7 +9,7 @@ away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf 
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax.scipy.special import ndtr
+from jax.scipy.special import erf, ndtr
 from jaxtyping import Array, ArrayLike, Float
 
 # Squared norms below this are treated as zero vectors. Far below any geometric length in this library
@@ -73,6 +73,7 @@ def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Arr
 
 
 _INV_SQRT_2PI = 0.3989422804014327
+_INV_SQRT_2 = 0.7071067811865476
 
 
 def _normal_pdf(z):
@@ -87,16 +88,24 @@ def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..
     ``min(mean, upper)`` is the full well (the clean value cannot exceed full scale); clipping the noisy value
     at 0 raises the mean of dark pixels (to ``0.40 std`` at ``mean = 0``), and discarding readings at the top
     lowers the mean of pixels near full scale (to ``upper - 0.80 std`` at ``mean >= upper``). Far from both
-    ends it is ``mean``. Smooth and increasing in ``mean`` for every real ``mean`` (a negative ``mean``
-    tends to 0 with a non-zero slope). ``std = 0`` (or non-finite) gives
-    ``clip(mean, 0, upper)``. Finite values and gradients for every finite input.
+    ends it is ``mean``. Smooth and increasing in ``mean`` for every real ``mean`` (a negative ``mean`` tends
+    to 0 with a non-zero slope). ``std = 0`` (or non-finite) gives ``clip(mean, 0, upper)``. Finite values and
+    gradients for every finite input; in float32 the absolute error is ~1e-7 for ``std <= upper`` and stays
+    below ~1e-5 up to ``std = 1000 upper``.
     """
     x = jnp.minimum(jnp.asarray(mean), upper)
     std = jnp.asarray(std)
     noisy = jnp.isfinite(std) & (std > 0)
     s = jnp.where(noisy, std, 1.0)
     a, b = x / s, (upper - x) / s  # b >= 0, so ndtr(b) >= 1/2: no division by ~0
-    # E[max(X, 0); X < upper] = x (P(X > 0) - P(X >= upper)) + s (pdf(a) - pdf(b)), written with ndtr(a)
-    # and ndtr(-b) so that neither tail cancels catastrophically.
-    truncated = x * (ndtr(a) - ndtr(-b)) + s * (_normal_pdf(a) - _normal_pdf(b))
+    # E[max(X, 0); X < upper] = x P(0 < X < upper) + s (pdf(a) - pdf(b)). Both differences are written so
+    # that they do not cancel: P(0 < X < upper) with ndtr tails when a < 0 and with erf (accurate near 0)
+    # otherwise, and pdf(a) - pdf(b) as the larger pdf times expm1(-|b^2 - a^2| / 2) (never overflows). Taken
+    # as plain differences they lost all digits for std >> upper (both ~1/2 and ~0.4): the mean stopped
+    # increasing.
+    inside = jnp.where(a < 0, ndtr(a) - ndtr(-b), 0.5 * (erf(a * _INV_SQRT_2) + erf(b * _INV_SQRT_2)))
+    squares = ((upper - 2.0 * x) / s) * (upper / s)  # b^2 - a^2
+    shrink = jnp.expm1(-0.5 * jnp.abs(squares))
+    pdf_difference = jnp.where(squares >= 0, -_normal_pdf(a) * shrink, _normal_pdf(b) * shrink)
+    truncated = x * inside + s * pdf_difference
     return jnp.where(noisy, truncated / ndtr(b), jnp.clip(x, 0.0, upper))
