@@ -4,7 +4,7 @@ Every row is rendered with lightfit's forward model, given camera noise with `da
 through the default pipeline (`lightfit.fit_observations`: closed-form init, 4 starts, Levenberg–Marquardt,
 Cholesky). For every row:
 
-* forward values and gradients (in every light and material parameter) are finite;
+* forward values and gradients (in every light and material parameter, on the fit's pixels) are finite;
 * the fit terminates with a status and nothing in the `FitResult` is NaN or infinite;
 * every identifiability flag matches a pattern the row expects or allows, and the expected ones are there
   (an unexpected flag, such as "the model does not explain the photos", fails the row);
@@ -189,7 +189,7 @@ class Capture:
     rig: lf.LightRig  # the truth
     pixels: np.ndarray  # stored values in [0, 1] (sRGB-encoded when the noise model says so)
     mask: np.ndarray  # the N_PIXELS pixels the fit uses
-    gbuffer: lf.GBuffer
+    gbuffer: lf.GBuffer  # compacted to those pixels (one shape for every row)
     effects: lf.Effects
 
 
@@ -211,6 +211,7 @@ def synthesize(case: HardCase, dtype: str) -> Capture:
             reference = values.max() / case.peak
         else:
             reference = np.quantile(values, 1.0 - case.clip_fraction)
+        reference = reference if reference > 0 else 1.0  # a black photo stays black
         rig = lf.LightRig([_scaled(light, 1.0 / reference) for light in rig.lights],
                           lf.AmbientLight(rig.ambient.intensity / reference))
         radiance = radiance / reference
@@ -222,7 +223,8 @@ def synthesize(case: HardCase, dtype: str) -> Capture:
     chosen = np.random.default_rng(0).choice(usable, size=N_PIXELS, replace=False)
     mask = np.zeros(covered.size, bool)
     mask[chosen] = True
-    return Capture(mesh, camera, material, rig, pixels.astype(dtype), mask.reshape(covered.shape), gbuffer,
+    compact, _ = gbuffer.compact(np.sort(chosen))
+    return Capture(mesh, camera, material, rig, pixels.astype(dtype), mask.reshape(covered.shape), compact,
                    effects)
 
 
@@ -273,7 +275,7 @@ def test_forward_and_gradients_finite(case, dtype):
         sensor = lf.Sensor(case.exposure, case.noise.srgb)
         effects = dataclasses.replace(capture.effects, specular=True, ambient=True)  # what a fit traces
         image, grads = _image_and_gradients(capture.gbuffer, capture.rig, capture.material, sensor, effects)
-    assert not finite_leaves(image), "image"
+    assert not finite_leaves(image), "pixel values"
     assert not finite_leaves(grads), f"gradients: {finite_leaves(grads)}"
     assert np.any(np.asarray(image) > 0)
 
