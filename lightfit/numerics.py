@@ -49,6 +49,21 @@ def safe_pow(base: Float[ArrayLike, "..."], exponent: Float[ArrayLike, "..."]) -
     return jnp.where(positive, jnp.exp(exponent * jnp.log(safe_base)), 0.0)
 
 
+# `safe_exp` saturates above this: a relative change of e^30 ~ 1e13 is far beyond any step a fit needs, and
+# keeps every log-parameter's value (and its square in a residual sum) finite in float32.
+_EXP_CAP = 30.0
+
+
+def safe_exp(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """``exp(min(x, 30))``: finite in value and gradient for every finite ``x`` (flat beyond 30).
+
+    The map of every log-parameter: a solver step along a direction the data hardly see (a shininess with
+    ``ks ~ 1e-6``) can be ~1e4, and ``exp`` of that is ``inf`` in float32 -- and ``1 ** inf`` in the
+    specular lobe is NaN.
+    """
+    return jnp.exp(jnp.minimum(jnp.asarray(x), _EXP_CAP))
+
+
 def clamp01(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
     """Clip to ``[0, 1]`` (gradient 1 inside, 0 outside)."""
     return jnp.clip(x, 0.0, 1.0)

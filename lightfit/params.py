@@ -13,6 +13,9 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 * shininess: ``n = 1 + (n0 - 1) * exp(theta)``, so ``n >= 1``;
 * optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``.
 
+Every ``exp`` here is `lightfit.numerics.safe_exp` (flat beyond ``theta = 30``), so no solver step, however
+large, makes a value infinite.
+
 Gauge: with the albedo scale free, only albedo x intensity is identifiable, so the intensity of light 0 is held
 at its anchor value (`FreeParameters.held_intensity` says so and the report repeats it).
 
@@ -30,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from lightfit.numerics import safe_normalize
+from lightfit.numerics import safe_exp, safe_normalize
 from lightfit.scene import (
     AmbientLight,
     AreaLight,
@@ -181,19 +184,19 @@ class Parameterization(eqx.Module):
             elif isinstance(light, AreaLight):
                 light = eqx.tree_at(lambda li: li.center, light, light.center + self.length_scale * take(3))
             if self.free.held_intensity != index:
-                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity * jnp.exp(take(3)))
+                light = eqx.tree_at(lambda li: li.intensity, light, light.intensity * safe_exp(take(3)))
             lights.append(light)
         ambient = self.anchor_rig.ambient
         if self.free.ambient:
-            ambient = AmbientLight(ambient.intensity * jnp.exp(take(3)))
+            ambient = AmbientLight(ambient.intensity * safe_exp(take(3)))
         material = self.anchor_material
         if self.free.shininess:
             n0 = material.shininess
-            material = eqx.tree_at(lambda m: m.shininess, material, 1.0 + (n0 - 1.0) * jnp.exp(take(1)[0]))
+            material = eqx.tree_at(lambda m: m.shininess, material, 1.0 + (n0 - 1.0) * safe_exp(take(1)[0]))
         if self.free.ks:
-            material = eqx.tree_at(lambda m: m.ks, material, material.ks * jnp.exp(take(1)[0]))
+            material = eqx.tree_at(lambda m: m.ks, material, material.ks * safe_exp(take(1)[0]))
         if self.free.albedo_scale:
-            material = eqx.tree_at(lambda m: m.kd, material, material.kd * jnp.exp(take(1)[0]))
+            material = eqx.tree_at(lambda m: m.kd, material, material.kd * safe_exp(take(1)[0]))
         return LightRig(lights, ambient), material
 
     def zeros(self) -> Float[Array, " p"]:
