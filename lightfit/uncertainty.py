@@ -264,6 +264,8 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
         values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
         std = np.nan_to_num(std, nan=0.0, posinf=0.0, neginf=0.0)
         chi2 = reduced = 0.0
+        rig, material = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+                                               if jnp.issubdtype(x.dtype, jnp.floating) else x, (rig, material))
         flags = ("the residuals or their Jacobian are not finite at the solution: nothing is constrained",)
     return FitResult(
         rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,

@@ -36,12 +36,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import make_icosphere
+import trimesh
 
 import lightfit as lf
 from data_synth.noise import apply_noise
 from data_synth.rigs import direction_at, unit
+from lightfit.fit import prepare
 from lightfit.result import STATUS_TEXT
+from lightfit.uncertainty import assess
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -149,9 +151,17 @@ ROWS = [pytest.param(case, "float32", id=case.id) for case in CASES] + [
 # ------------------------------------------------------------------------------------------------ scene
 
 
+def icosphere(subdivisions: int) -> lf.Mesh:
+    """A unit trimesh icosphere with exact normals (tests/conftest.py has the same; a module of tests/slow
+    importing this one would see tests/slow/conftest.py under the name ``conftest``)."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    vertices = np.asarray(sphere.vertices, np.float64)
+    return lf.Mesh.from_arrays(vertices, np.asarray(sphere.faces), vertex_normals=vertices)
+
+
 @functools.lru_cache(maxsize=4)
 def _sphere_arrays():
-    base = make_icosphere(3)
+    base = icosphere(3)
     vertices = np.asarray(base.vertices, np.float64)
     faces = np.asarray(base.faces, np.int64)
     # Chord midpoints of 40 edges, inside the sphere: only the degenerate mesh references them.
@@ -359,3 +369,22 @@ def test_fit_terminates_flags_and_errors(case, dtype):
             true_total = sum(float(np.asarray(light.intensity)[channel]) for light in capture.rig.lights)
             std = float(np.sqrt(covariance[np.ix_(block, block)].sum()))
             assert abs(total - true_total) <= ERROR_MULTIPLE * std, f"sum of intensity.{c}: {total}"
+
+
+def test_non_finite_solution_is_reported_not_propagated():
+    """A solution the residuals cannot evaluate (here an infinite shininess, which makes ``1 ** inf`` in the
+    lobe NaN) comes back as a status and a flag, with a `FitResult` free of NaN and Inf."""
+    case = CASES[0]
+    capture = synthesize(case, "float32")
+    effects, free, _ = prepare(capture.mesh, capture.material, kinds=capture.rig.kinds)
+    observation = lf.Observation(capture.camera, capture.pixels, mask=capture.mask)
+    problem, _ = lf.build_problem(capture.mesh, capture.material, [observation], effects, lf.Sensor(),
+                                  case.noise)
+    broken = eqx.tree_at(lambda m: m.shininess, capture.material, jnp.asarray(jnp.inf, jnp.float32))
+    result = assess(problem, free, capture.rig, broken, options=lf.FitOptions(), status_index=0, steps=1,
+                    starts=1, start_time=0.0)
+    assert result.status == "non-finite values met" and not result.success
+    assert any("not finite" in flag for flag in result.flags)
+    arrays = (result.values, result.std, result.covariance, result.correlation, result.chi2, result.rig,
+              result.material)
+    assert not finite_leaves(arrays), finite_leaves(arrays)
