@@ -19,9 +19,10 @@ pixel is at 0.85 of full scale (or as the row says). Default noise: Gaussian rea
 float images. Each fit uses ``N_PIXELS`` foreground pixels drawn with a fixed seed through the observation
 mask, so rows of one light-kind structure share their compiled programs (CI time).
 
-Rows run in float32; the ``[f64-...]`` rows repeat a subset in float64 (``jax.enable_x64`` for that test
-only, via the ``x64`` fixture). Polar angles are measured from ``VIEW``, which is the surface normal at the
-view center of the sphere.
+Rows run in float32; the ``[f64-...]`` rows repeat a subset in float64 (``jax.enable_x64`` as a context for
+that test only: `in_precision`); tests/slow repeats every row in float64. Polar angles are measured from
+``VIEW``, which is the surface normal at the view center of the sphere. Point-light attenuation and area-light
+size, normal and samples are known inputs of a fit (held), so the true lights serve as its templates.
 """
 
 from __future__ import annotations
