@@ -8,9 +8,10 @@
   normals; intensities 0 to 1e4; ``ka, kd, ks`` 0 to 1; shininess 1 to 1e4; exposure 1e-3 to 1e3. The pixel
   values and the gradient of their sum in every light and material parameter must be finite.
 * `test_fit_finite` (expensive, 6 examples): a synthesized photo of the hard-case sphere (tests/
-  test_hard_cases.py) with a random light at 0 to 180 degrees from the view, intensity, ambient, ``ks``,
-  shininess and noise level near their edges, fitted by the default pipeline: it terminates with a status
-  and nothing in the `FitResult` is NaN or infinite. It shares the catalogue's compiled programs.
+  test_hard_cases.py) with a random light at 0 to 180 degrees from the view, its strength relative to an
+  ambient term, ``ks``, shininess, noise level and peak brightness (1% to 100% of full scale) near their
+  edges, fitted by the default pipeline: it terminates with a status and nothing in the `FitResult` is NaN
+  or infinite. It shares the catalogue's compiled programs.
 * `test_clipped_normal_mean` (100 examples): the residual's clipped-reading mean is finite with finite
   gradients everywhere, within ``[0, upper]``, increasing in the mean, and equal to a direct numerical
   integral of the truncated normal.
@@ -28,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from test_hard_cases import HardCase, directional, finite_leaves, fitted, in_precision, synthesize
 
@@ -154,17 +155,20 @@ def fit_cases(draw):
         ks=draw(edge_float(1e-6, 1.0, log=True)), shininess=draw(edge_float(1.0, 1e4, log=True)),
         ambient=draw(st.one_of(st.just(0.0), edge_float(1e-4, 0.5, log=True))),
         noise=lf.NoiseModel(gain=0.0, read_sigma=read_sigma, bit_depth=32, srgb=False),
-        peak=draw(st.one_of(st.none(), edge_float(0.01, 1.0))))
+        peak=draw(edge_float(0.01, 1.0)))  # brightest clean pixel, as a fraction of full scale
 
 
 def check_fit(case):
     try:
         with in_precision("float32"):
             synthesize(case, "float32")
-    except ValueError:  # fewer usable pixels than the fit takes (all saturated): not a fit case
+    except ValueError:  # fewer usable pixels than the fit takes (nearly all saturated): not a fit case
+        event("skipped: fewer usable pixels than the fit takes")
         return
     with in_precision("float32"):
         result = fitted(case, "float32")
+    event(f"status: {result.status}")
+    event("flagged" if result.flags else "no flags")
     assert result.status in set(STATUS_TEXT.values())
     arrays = dict(values=result.values, std=result.std, covariance=result.covariance,
                   correlation=result.correlation, chi2=result.chi2, reduced_chi2=result.reduced_chi2,
