@@ -12,12 +12,15 @@
   ambient term, ``ks``, shininess, noise level and peak brightness (1% to 100% of full scale) near their
   edges, fitted by the default pipeline: it terminates with a status and nothing in the `FitResult` is NaN
   or infinite. It shares the catalogue's compiled programs.
+* `test_rasterize_any_camera_finite` (30 examples): the hard-case sphere with zero-area triangles seen by a
+  camera inside it, touching it, up to 100 radii away, looking at or past it, with a 1 to 170 degree field
+  of view: a finite G-buffer, barycentrics in [0, 1] summing to 1, positive depth, unit (or zero) normals.
 * `test_clipped_normal_mean` (100 examples): the residual's clipped-reading mean is finite with finite
   gradients everywhere, within ``[0, upper]``, increasing in the mean, and equal to a direct numerical
   integral of the truncated normal.
 
 Examples are derandomized (the ``lightfit`` hypothesis profile in conftest.py), bounded and without a
-deadline. ``tests/slow/test_properties_many.py`` reruns the first two with 2000 and 200 examples.
+deadline. ``tests/slow/test_properties_many.py`` reruns the first three with 2000, 200 and 500 examples.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
-from test_hard_cases import HardCase, directional, finite_leaves, fitted, in_precision, synthesize
+from test_hard_cases import HardCase, build_mesh, directional, finite_leaves, fitted, in_precision, synthesize
 
 import lightfit as lf
 from lightfit.numerics import clipped_normal_mean
@@ -41,6 +44,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 FORWARD_EXAMPLES = 150
 FIT_EXAMPLES = 6
+RASTER_EXAMPLES = 30
 N_POINTS = 16
 
 
@@ -182,6 +186,45 @@ def check_fit(case):
 @given(fit_cases())
 def test_fit_finite(case):
     check_fit(case)
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+@st.composite
+def camera_cases(draw):
+    """A camera anywhere: inside the sphere, touching it, far away; looking at it or past it; narrow or
+    very wide field of view."""
+    eye = draw(unit_vectors(np.eye(3))) * draw(st.one_of(st.just(1.0), edge_float(0.05, 100.0, log=True)))
+    target = eye + draw(unit_vectors(np.eye(3))) if draw(st.booleans()) else np.zeros(3)
+    up = draw(unit_vectors(np.eye(3)))
+    forward = target - eye
+    if np.linalg.norm(np.cross(forward, up)) < 1e-6 * np.linalg.norm(forward):
+        up = np.array([forward[1], -forward[0], 0.0]) if abs(forward[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    fov = draw(edge_float(1.0, 170.0))
+    return lf.Camera.look_at(eye, target, up, fov_y_degrees=fov, width=24, height=24)
+
+
+@functools.lru_cache(maxsize=1)
+def _mesh():
+    return build_mesh("degenerate")  # the sphere with zero-area triangles
+
+
+def check_rasterize(camera):
+    gbuffer = lf.rasterize(_mesh(), camera)
+    assert not finite_leaves(gbuffer), finite_leaves(gbuffer)
+    mask = np.asarray(gbuffer.mask)
+    bary = np.asarray(gbuffer.barycentrics)[mask]
+    assert np.all((bary >= 0) & (bary <= 1)) and np.allclose(bary.sum(axis=1), 1.0, atol=1e-5)
+    assert np.all(np.asarray(gbuffer.depth)[mask] > 0)
+    lengths = np.linalg.norm(np.asarray(gbuffer.surface.normal)[mask], axis=1)
+    assert np.all((np.abs(lengths - 1) < 1e-4) | (lengths == 0))
+
+
+@settings(max_examples=RASTER_EXAMPLES)
+@given(camera_cases())
+def test_rasterize_any_camera_finite(camera):
+    check_rasterize(camera)
 
 
 # ------------------------------------------------------------------------------------- clipped mean
