@@ -16,7 +16,7 @@ import functools
 
 import numpy as np
 import pytest
-from conftest import make_icosphere
+from test_hard_cases import icosphere
 
 import lightfit as lf
 from data_synth.rigs import direction_at, unit
@@ -33,7 +33,7 @@ COMBINATIONS.append(("bfgs", "cholesky"))  # the linear solver is not used by BF
 
 @functools.lru_cache(maxsize=1)
 def problem_and_start():
-    mesh = make_icosphere(2)
+    mesh = icosphere(2)
     camera = lf.Camera.look_at(3.2 * VIEW, width=32, height=32, fov_y_degrees=40.0)
     material = lf.Material(ka=0.6, kd=0.6, ks=0.0)
     rig = lf.LightRig([lf.DirectionalLight(direction=direction_at(VIEW, 30.0, 20.0), intensity=0.8)])
