@@ -1,12 +1,13 @@
 """Property-based tests (hypothesis) over random scenes, rigs and parameters near the edges of their ranges.
 
 * `test_forward_values_and_gradients_finite` (cheap, 150 examples): random surface points with random
-  normals (some exactly zero) and a rig of one directional, one point and one area light, Phong or
-  Blinn-Phong, linear or sRGB sensor. Every parameter is drawn with its edges over-represented: directions
-  exactly along or against a normal, zero vectors, lengths 1e-3 to 1e3; point lights and area-light centers
-  exactly on a surface point or 1e-4 to 1e3 away; zero attenuation coefficients; area sides 0 to 1e3; zero
-  normals; intensities 0 to 1e4; ``ka, kd, ks`` 0 to 1; shininess 1 to 1e4; exposure 1e-3 to 1e3. The pixel
-  values and the gradient of their sum in every light and material parameter must be finite.
+  normals (some exactly zero) and a rig of one directional, one point and one area light, Phong with a
+  linear sensor or Blinn-Phong with an sRGB one (all four pairings in the slow tier). Every parameter is
+  drawn with its edges over-represented: directions exactly along or against a normal, zero vectors, lengths
+  1e-3 to 1e3; point lights and area-light centers exactly on a surface point or 1e-4 to 1e3 away; zero
+  attenuation coefficients; area sides 0 to 1e3; zero normals; intensities 0 to 1e4; ``ka, kd, ks`` 0 to 1;
+  shininess 1 to 1e4; exposure 1e-3 to 1e3. The pixel values and the gradient of their sum in every light
+  and material parameter must be finite.
 * `test_fit_finite` (expensive, 6 examples): a synthesized photo of the hard-case sphere (tests/
   test_hard_cases.py) with a random light at 0 to 180 degrees from the view, its strength relative to an
   ambient term, ``ks``, shininess, noise level and peak brightness (1% to 100% of full scale) near their
@@ -80,8 +81,14 @@ class Structure:
     srgb: bool
 
 
+# Compiled structures (specular model, sRGB sensor): two cover all four code paths in CI; the slow tier runs
+# all four combinations.
+CI_STRUCTURES = (Structure("phong", False), Structure("blinn", True))
+ALL_STRUCTURES = tuple(Structure(model, srgb) for model in ("phong", "blinn") for srgb in (False, True))
+
+
 @st.composite
-def forward_cases(draw):
+def forward_cases(draw, structures=CI_STRUCTURES):
     """A random surface, rig, material and sensor (see the module docstring)."""
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
     position = rng.uniform(-1.0, 1.0, (N_POINTS, 3))
@@ -113,7 +120,7 @@ def forward_cases(draw):
     rig = lf.LightRig([directional, point, area], lf.AmbientLight(rgb(0.0, 1e4)))
     material = lf.Material(ka=rgb(0.0, 1.0), kd=rgb(0.0, 1.0), ks=rgb(0.0, 1.0),
                            shininess=draw(edge_float(1.0, 1e4, log=True)))
-    structure = Structure(draw(st.sampled_from(["phong", "blinn"])), draw(st.booleans()))
+    structure = draw(st.sampled_from(structures))
     exposure = draw(edge_float(1e-3, 1e3, log=True))
     surface = lf.Surface(*(jnp.asarray(x, jnp.float32) for x in (position, normal, albedo, view)))
     return surface, rig, material, exposure, structure

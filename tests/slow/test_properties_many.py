@@ -13,7 +13,15 @@ from __future__ import annotations
 import pytest
 import test_hard_cases as catalogue  # a module, so that its tests are not collected twice
 from hypothesis import given, settings
-from test_properties import camera_cases, check_fit, check_forward, check_rasterize, fit_cases, forward_cases
+from test_properties import (
+    ALL_STRUCTURES,
+    camera_cases,
+    check_fit,
+    check_forward,
+    check_rasterize,
+    fit_cases,
+    forward_cases,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
@@ -23,7 +31,7 @@ RASTER_EXAMPLES = 500
 
 
 @settings(max_examples=FORWARD_EXAMPLES)
-@given(forward_cases())
+@given(forward_cases(structures=ALL_STRUCTURES))
 def test_forward_values_and_gradients_finite_many(case):
     check_forward(case)
 
