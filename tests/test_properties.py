@@ -4,10 +4,10 @@
   normals (some exactly zero) and a rig of one directional, one point and one area light, Phong with a
   linear sensor or Blinn-Phong with an sRGB one (all four pairings in the slow tier). Every parameter is
   drawn with its edges over-represented: directions exactly along or against a normal, zero vectors, lengths
-  1e-3 to 1e3; point lights and area-light centers exactly on a surface point or 1e-4 to 1e3 away; zero
-  attenuation coefficients; area sides 0 to 1e3; zero normals; intensities 0 to 1e4; ``ka, kd, ks`` 0 to 1;
-  shininess 1 to 1e4; exposure 1e-3 to 1e3. The pixel values and the gradient of their sum in every light
-  and material parameter must be finite.
+  1e-3 to 1e3; point lights and area-light centers exactly on a surface point or 1e-4 to 1e3 away;
+  attenuation coefficients 0 or 1e-3 to 10; area sides 0 to 1e3; zero normals; intensities 0 to 1e4;
+  ``ka, kd, ks`` 0 to 1; shininess 1 to 1e4; exposure 1e-3 to 1e3. The pixel values and the gradient of
+  their sum in every light and material parameter must be finite.
 * `test_fit_finite` (expensive, 6 examples): a synthesized photo of the hard-case sphere (tests/
   test_hard_cases.py) with a random light at 0 to 180 degrees from the view, its strength relative to an
   ambient term, ``ks``, shininess, noise level and peak brightness (1% to 100% of full scale) near their
@@ -112,7 +112,9 @@ def forward_cases(draw, structures=CI_STRUCTURES):
 
     directional = lf.DirectionalLight(direction=draw(magnitude()) * draw(unit_vectors(surface_normals)),
                                       intensity=rgb(0.0, 1e4))
-    attenuation = np.asarray(draw(st.tuples(*[edge_float(0.0, 10.0)] * 3)))  # 0 included: (0, 0, 0) too
+    # Each coefficient 0 or 1e-3 to 10 ((0, 0, 0) included: no light). Coefficients like 1e-38 are outside the
+    # domain: 1e4 / 1e-38 is not a float32, whatever the shader does (the slow tier found it as inf * 0).
+    attenuation = np.asarray(draw(st.tuples(*[magnitude(1e-3, 10.0)] * 3)))
     point = lf.PointLight(position=placed(), intensity=rgb(0.0, 1e4), attenuation=attenuation)
     area = lf.AreaLight(center=placed(), normal=draw(magnitude()) * draw(unit_vectors(surface_normals)),
                         size=np.asarray([draw(magnitude()), draw(magnitude())]), intensity=rgb(0.0, 1e4),
@@ -205,8 +207,8 @@ def camera_cases(draw):
     eye = draw(unit_vectors(np.eye(3))) * draw(st.one_of(st.just(1.0), edge_float(0.05, 100.0, log=True)))
     target = eye + draw(unit_vectors(np.eye(3))) if draw(st.booleans()) else np.zeros(3)
     up = draw(unit_vectors(np.eye(3)))
-    forward = target - eye
-    if np.linalg.norm(np.cross(forward, up)) < 1e-6 * np.linalg.norm(forward):
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    if np.linalg.norm(np.cross(forward, up)) < 1e-6:  # look_at rejects an up along the view: pick another
         up = np.array([forward[1], -forward[0], 0.0]) if abs(forward[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
     fov = draw(edge_float(1.0, 170.0))
     return lf.Camera.look_at(eye, target, up, fov_y_degrees=fov, width=24, height=24)
