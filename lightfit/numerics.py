@@ -19,18 +19,18 @@ _TINY_SQUARED_NORM = 1e-30
 _TINY_BASE = 1e-30
 
 
-def safe_norm(v: Float[ArrayLike, "... 3"], axis: int = -1) -> Float[Array, "..."]:
-    """Euclidean norm along ``axis`` whose gradient at the zero vector is zero instead of NaN."""
+def safe_norm(v: Float[ArrayLike, "... 3"]) -> Float[Array, "..."]:
+    """Euclidean norm over the last axis whose gradient at the zero vector is zero instead of NaN."""
     v = jnp.asarray(v)
-    squared = jnp.sum(v * v, axis=axis)
+    squared = dot(v, v)
     nonzero = squared > _TINY_SQUARED_NORM
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
 
 
-def safe_normalize(v: Float[ArrayLike, "... 3"], axis: int = -1) -> Float[Array, "... 3"]:
-    """``v / |v|`` along ``axis``; the zero vector maps to the zero vector (with zero gradient)."""
+def safe_normalize(v: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
+    """``v / |v|`` over the last axis; the zero vector maps to the zero vector (with zero gradient)."""
     v = jnp.asarray(v)
-    squared = jnp.sum(v * v, axis=axis, keepdims=True)
+    squared = dot(v, v)[..., None]
     nonzero = squared > _TINY_SQUARED_NORM
     inv_norm = jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
     return v * inv_norm
@@ -83,8 +83,19 @@ def safe_divide(numerator: Float[ArrayLike, "..."], denominator: Float[ArrayLike
 
 
 def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Array, "..."]:
-    """Dot product over the last axis, broadcasting leading axes."""
-    return jnp.sum(jnp.asarray(a) * jnp.asarray(b), axis=-1)
+    """Dot product of 3-vectors over the last axis, broadcasting leading axes.
+
+    Written out as three products and two sums, not ``jnp.sum(a * b, axis=-1)``: with jax/jaxlib 0.10.2 on
+    the CPU, XLA miscompiles that reduction inside ``jit(jacfwd(...))`` once its result is multiplied by
+    another per-pixel array (``N.L * albedo``, every diffuse term): beyond ~2k pixels whole Jacobian columns
+    came out wrong, and Levenberg–Marquardt stopped far from the optimum. Eager evaluation, single JVPs and
+    this form are right (``tests/test_numerics.py::test_dot_jacobian_is_right_under_jit``). It is also a
+    plain elementwise fusion, with no reduction to schedule.
+    """
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    if a.shape[-1:] != (3,) or b.shape[-1:] != (3,):
+        raise ValueError(f"dot: expected 3-vectors on the last axis, got shapes {a.shape} and {b.shape}")
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 _INV_SQRT_2PI = 0.3989422804014327

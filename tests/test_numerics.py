@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import lightfit as lf
-from lightfit.numerics import clamp01, dot, positive_part, safe_divide
+from lightfit.numerics import clamp01, dot, positive_part, safe_divide, safe_normalize
 
 # One jit per function: hypothesis calls these many times with the same shapes.
 norm = jax.jit(lf.safe_norm)
@@ -147,3 +147,31 @@ def test_safe_pow_gradients_finite_in_float64_at_extremes(x64):
     np.testing.assert_allclose(
         np.asarray(lf.safe_pow(x, 1e4))[4:], [0.5**1e4, (1 - 1e-12) ** 1e4, 1.0], rtol=1e-12, atol=1e-300
     )
+
+
+@pytest.mark.parametrize("pixels", [2048, 6957])
+def test_dot_jacobian_is_right_under_jit(pixels):
+    """``N.L`` times a per-pixel albedo, differentiated with ``jit(jacfwd)`` in the light's tangent tilts and
+    log intensities, equals the eager Jacobian. XLA's CPU backend (jax 0.10.2) miscompiled the
+    ``jnp.sum(a * b, -1)`` form of this at these sizes: whole columns came out wrong."""
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=(pixels, 3)).astype(np.float32)
+    normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))
+    albedo = jnp.asarray(rng.uniform(0.5, 1.0, (pixels, 3)).astype(np.float32))
+    base = jnp.array([0.3, 0.7, 0.6], jnp.float32)
+    basis = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], jnp.float32)
+
+    def diffuse(q):
+        to_light = safe_normalize(base + q[:2] @ basis)
+        return positive_part(dot(normals, to_light))[:, None] * albedo * jnp.exp(q[2:5])
+
+    q = jnp.zeros(8, jnp.float32)
+    jitted = np.asarray(jax.jit(jax.jacfwd(diffuse))(q)).reshape(-1, 8)
+    eager = np.asarray(jax.jacfwd(diffuse)(q)).reshape(-1, 8)
+    np.testing.assert_allclose(jitted, eager, rtol=0, atol=1e-5)
+    assert np.all(eager[:, 5:] == 0.0)
+
+
+def test_dot_rejects_other_than_three_vectors():
+    with pytest.raises(ValueError, match="3-vectors"):
+        dot(jnp.ones((4, 2)), jnp.ones((4, 2)))
