@@ -239,6 +239,11 @@ def parse(argv=None):
         action="store_true",
         help="merge into an existing CSV of the same tag (for a sweep split over invocations)",
     )
+    parser.add_argument(
+        "--merge", type=Path, nargs="+", default=None, metavar="CSV",
+        help="measure nothing: merge these CSVs (later ones win per capture/knob/value; e.g. parts run on "
+        "separate machines of one kind) and write the CSV, Markdown and plot to --out with --tag",
+    )
     parser.add_argument("--child-f64", type=Path, default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
@@ -280,6 +285,8 @@ def main(argv=None) -> int:
         args.child_f64.write_text(json.dumps(rows))
         return 0
 
+    if args.merge:
+        return merge(args.merge, args.out, args.tag)
     captures = args.captures.split(",") if args.captures else (["dir1"] if args.quick else list(C.CAPTURES))
     knobs = args.knobs.split(",") if args.knobs else list(KNOBS)
     # The float64 child runs first, before this process initializes the backend: on a GPU, JAX preallocates
@@ -318,6 +325,33 @@ def main(argv=None) -> int:
     return 0
 
 
+def merge(paths: list[Path], out: Path, tag: str | None) -> int:
+    """Merge CSVs of split runs (rows keyed by capture/knob/value, later files win) into one result set.
+    The machine block is the last file's, with every source's device and date listed."""
+    rows: list[dict] = []
+    machines = []
+    for path in paths:
+        rows = C.merge_rows(rows, C.read_csv(path), key)
+        machines.append(C.read_machine(path))
+    devices = {m.get("device") for m in machines}
+    if len(devices) > 1:
+        C.note(f"merging results of different devices: {sorted(map(str, devices))}")
+    machine = dict(machines[-1])
+    if os.environ.get("LIGHTFIT_COMMIT"):  # a copied tree's git metadata can lag behind the code that ran
+        machine["lightfit_commit"] = os.environ["LIGHTFIT_COMMIT"]
+    machine["merged_from"] = "; ".join(
+        f"{path.name} ({m.get('device')}, {m.get('date')}, lightfit {m.get('lightfit_commit')})"
+        for path, m in zip(paths, machines)
+    )
+    tag = tag or paths[-1].stem.removeprefix("accuracy_vs_time_")
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = C.write_csv(C.output_path(out, "accuracy_vs_time", ".csv", tag), rows, machine)
+    png_path = plot(rows, C.output_path(out, "accuracy_vs_time", ".png", tag), machine)
+    md_path = write_report(rows, C.output_path(out, "accuracy_vs_time", ".md", tag), machine, png_path)
+    C.log(f"merged {len(rows)} rows from {len(paths)} files: {csv_path}, {md_path}")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- report
 
 
@@ -345,13 +379,17 @@ COLUMNS = [
 def write_report(rows, path: Path, machine: dict, png_path) -> Path:
     sections = []
     for name in dict.fromkeys(row["capture"] for row in rows):
-        subset = [row for row in rows if row["capture"] == name]
+        order = ("baseline",) + KNOBS  # rows of split runs arrive in any order: baseline first, knob by knob
+        subset = sorted((row for row in rows if row["capture"] == name),
+                        key=lambda row: order.index(row["knob"]) if row["knob"] in order else len(order))
+        base = next((row for row in subset if row["knob"] == "baseline"), subset[0])
         description = C.CAPTURES[name].description
-        source = subset[0].get("source", "")
-        crb = subset[0].get("crb_dir_deg")
-        trials = subset[0].get("trials", 1)
+        source = base.get("source", "")
+        crb = base.get("crb_dir_deg")
+        trials = base.get("trials", 1)
         head = f"{description}; built with {source}; errors are RMS over {trials} noise draw(s)." + (
-            f" Cramér–Rao bound on the direction at the baseline: {C.fmt(crb)} deg." if crb else ""
+            f" Cramér–Rao bound on the direction at the baseline: {C.fmt(crb)} deg."
+            if isinstance(crb, float) and np.isfinite(crb) else ""
         )
         sections.append((f"{name}", head + "\n\n" + C.markdown_table(subset, COLUMNS)))
     sections.append(

@@ -265,6 +265,18 @@ def read_csv(path: Path) -> list[dict]:
     return [{key: _parse(value) for key, value in row.items()} for row in csv.DictReader(lines)]
 
 
+def read_machine(path: Path) -> dict[str, str]:
+    """The ``# key: value`` machine lines at the top of a `write_csv` file."""
+    machine = {}
+    with open(path) as handle:
+        for line in handle:
+            if not line.startswith("# "):
+                break
+            key, _, value = line[2:].rstrip("\n").partition(": ")
+            machine[key] = value
+    return machine
+
+
 def merge_rows(old: list[dict], new: list[dict], key: Callable[[dict], tuple]) -> list[dict]:
     """``old`` rows not re-measured in ``new`` (same ``key``), then ``new``: for sweeps split over several
     invocations (``--append``). Keys are compared as strings, since CSV round trips change types."""

@@ -662,7 +662,9 @@ def parse(argv=None):
         "--quick", action="store_true", help="dir1 at 64^2, two learning rates, small renders"
     )
     parser.add_argument("--out", type=Path, default=C.DEFAULT_OUT)
-    parser.add_argument("--only", default=",".join(PARTS), help=f"comma list of parts: {','.join(PARTS)}")
+    parser.add_argument("--only", default=",".join(PARTS),
+                        help=f"comma list of parts: {','.join(PARTS)}; 'report' (with --append) only rebuilds "
+                        "the Markdown from the CSVs")
     parser.add_argument("--captures", default=None, help="fitting captures (default dir1,dir_point)")
     parser.add_argument("--size", type=int, default=None, help="fitting resolution (default 128; GPU 512)")
     parser.add_argument("--lrs", default=None, help="Adam learning rates (default 1e-3,3e-3,1e-2,3e-2,1e-1)")
@@ -736,23 +738,30 @@ def main(argv=None) -> int:
     tag = args.tag or C.device_tag()
     C.log(f"peers on {machine['device']} ({machine['cpu']}, load {machine['load_avg_1_5_15']}): {args.parts}")
     sections = []
+    # With --append, a part not run now is still reported from its CSV, so a sweep split into
+    # `--only scipy,optax` and `--only opengl` ends with one complete Markdown file.
+    fit_path = C.output_path(args.out, "peers", ".csv", tag)
+    gl_path = C.output_path(args.out, "peers_opengl", ".csv", tag)
     fit_rows: list[dict] = []
     if "scipy" in args.parts or "optax" in args.parts:
-        path = C.output_path(args.out, "peers", ".csv", tag)
-        earlier = C.previous_rows(path, args.append)
         fit_rows = C.merge_rows(
-            earlier,
-            [dict(r, measured=machine["date"]) for r in fit_peers(args, args.parts, machine)],
+            C.previous_rows(fit_path, args.append),
+            [dict(r, size=args.size, measured=machine["date"]) for r in fit_peers(args, args.parts, machine)],
             lambda r: (r.get("capture"), r.get("pixels"), r.get("method"), r.get("lr")),
         )
-        C.write_csv(path, fit_rows, machine)
+        C.write_csv(fit_path, fit_rows, machine)
+    elif args.append and fit_path.exists():
+        fit_rows = C.read_csv(fit_path)
+    if fit_rows:
+        sizes = sorted({str(r.get("size") or args.size) for r in fit_rows})
         shown = [r for r in fit_rows if r["method"] != "optax-adam" or r.get("best_lr")]
         sections.append(
             (
                 "Fitting peers at equal accuracy",
                 (
-                    f"Same start (lightfit's best closed-form start), same pixels and weights; {args.size}^2 "
-                    f"images. Equal accuracy = χ² within {args.delta_chi2:g} of the best final χ² of any "
+                    f"Same start (lightfit's best closed-form start), same pixels and weights; "
+                    f"{', '.join(size + '^2' for size in sizes)} images. Equal accuracy = χ² within "
+                    f"{args.delta_chi2:g} of the best final χ² of any "
                     "method (float64 NumPy cost on each method's parameters). `x LM` = peer time / lightfit "
                     "LM time, measured in the same run. lightfit's time is to its own convergence (an upper "
                     "bound of its time to reach). Adam: the best learning rate of the grid is shown; all "
@@ -764,14 +773,19 @@ def main(argv=None) -> int:
         adam = [r for r in fit_rows if r["method"] == "optax-adam"]
         if adam:
             sections.append(("Adam learning-rate grid", C.markdown_table(adam, FIT_COLUMNS)))
+    gl_rows: list[dict] = []
+    info = None
     if "opengl" in args.parts:
         gl_rows, info = opengl_peer(args, machine)
         if gl_rows:
-            path = C.output_path(args.out, "peers_opengl", ".csv", tag)
-            gl_rows = C.merge_rows(C.previous_rows(path, args.append),
+            gl_rows = C.merge_rows(C.previous_rows(gl_path, args.append),
                                    [dict(r, measured=machine["date"]) for r in gl_rows],
                                    lambda r: (r.get("capture"), r.get("size")))
-            C.write_csv(path, gl_rows, machine)
+            C.write_csv(gl_path, gl_rows, machine)
+    elif args.append and gl_path.exists():
+        gl_rows = C.read_csv(gl_path)
+        info = gl_rows[0].get("gl") if gl_rows else None
+    if "opengl" in args.parts or gl_rows:
         sections.append(
             (
                 "Forward rendering: OpenGL (moderngl) vs lightfit",
@@ -785,6 +799,8 @@ def main(argv=None) -> int:
                 ),
             )
         )
+    if not any(part in args.parts for part in PARTS):  # report only: the machine is the one that measured
+        machine = next((C.read_machine(path) for path in (fit_path, gl_path) if path.exists()), machine)
     md = C.write_markdown(
         C.output_path(args.out, "peers", ".md", tag), "Peers side by side", machine, sections
     )
