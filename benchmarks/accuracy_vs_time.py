@@ -376,6 +376,44 @@ COLUMNS = [
 ]
 
 
+# An estimator whose RMS error over a few noise draws is within this factor of the Cramér–Rao bound is
+# "at the bound": with 3 draws of 9-15 parameters, the RMS ratio of an efficient fit scatters by ~+-30%.
+CRB_LEVEL = 1.5
+
+
+def _number(row, key) -> float:
+    value = row.get(key)
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
+
+
+def frontier_text(subset: list[dict]) -> str:
+    """In words: the Pareto frontier of direction error vs full-fit time, and the cheapest runs that stay at
+    the Cramér–Rao bound on the baseline's data (same pixels: only how the fit is done changes)."""
+    runs = [r for r in subset if not r.get("error") and np.isfinite(_number(r, "full_s"))
+            and np.isfinite(_number(r, "dir_err_deg"))]
+    if not runs:
+        return "No finished runs."
+    points = [(_number(r, "full_s"), _number(r, "dir_err_deg")) for r in runs]
+    front = [runs[i] for i in pareto_front(points)]
+
+    def label(r):
+        return (f"{r['knob']}={r['value']} ({C.fmt(_number(r, 'full_s'))} s, {C.fmt(_number(r, 'dir_err_deg'))} "
+                f"deg, err/CRB {C.fmt(_number(r, 'err_over_crb'))})")
+
+    text = "Pareto frontier, direction error vs full-fit time: " + "; ".join(label(r) for r in front) + "."
+    base = next((r for r in runs if r["knob"] == "baseline"), None)
+    if base is not None:
+        same_data = [r for r in runs if r.get("pixels") == base.get("pixels")
+                     and _number(r, "err_over_crb") <= CRB_LEVEL]
+        if same_data:
+            cheapest = min(same_data, key=lambda r: _number(r, "full_s"))
+            solve = min(same_data, key=lambda r: _number(r, "solve_s"))
+            text += (f" Cheapest at the bound (err/CRB <= {CRB_LEVEL}) on the baseline's {base.get('pixels')} "
+                     f"pixels: full fit {label(cheapest)}; solve alone {solve['knob']}={solve['value']} "
+                     f"({C.fmt(_number(solve, 'solve_s'))} s).")
+    return text
+
+
 def write_report(rows, path: Path, machine: dict, png_path) -> Path:
     sections = []
     for name in dict.fromkeys(row["capture"] for row in rows):
@@ -391,7 +429,8 @@ def write_report(rows, path: Path, machine: dict, png_path) -> Path:
             f" Cramér–Rao bound on the direction at the baseline: {C.fmt(crb)} deg."
             if isinstance(crb, float) and np.isfinite(crb) else ""
         )
-        sections.append((f"{name}", head + "\n\n" + C.markdown_table(subset, COLUMNS)))
+        sections.append((f"{name}", head + "\n\n" + frontier_text(subset) + "\n\n"
+                         + C.markdown_table(subset, COLUMNS)))
     sections.append(
         (
             "Columns",
@@ -479,6 +518,7 @@ def plot(rows, path: Path, machine: dict):
                 ax.axhline(1.0, color="k", lw=0.6, ls=":")
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # labels of 2..9 x 10^k overlap
             ax.set_xlabel("full fit time, steady state (s)")
             ax.set_ylabel(label)
             ax.set_title(f"{name}: {label.split(' (')[0]}", fontsize=10)
