@@ -317,12 +317,16 @@ def main(argv=None) -> int:
             C.log(f"[{name}] {knob} = {label}")
             rows.append(dict(runner.run(knob, label, cfg), measured=machine["date"]))
             C.write_csv(csv_path, C.merge_rows(earlier, rows + f64_rows, key), machine)  # survives a kill
-    rows = C.merge_rows(earlier, rows + f64_rows, key)
-    C.write_csv(csv_path, rows, machine)
-    png_path = plot(rows, C.output_path(args.out, "accuracy_vs_time", ".png", tag), machine)
-    md_path = write_report(rows, C.output_path(args.out, "accuracy_vs_time", ".md", tag), machine, png_path)
-    C.log(f"wrote {csv_path}, {md_path}" + (f", {png_path}" if png_path else ""))
+    write_results(C.merge_rows(earlier, rows + f64_rows, key), args.out, tag, machine)
     return 0
+
+
+def write_results(rows: list[dict], out: Path, tag: str, machine: dict) -> None:
+    """The CSV, the plot (where matplotlib is installed) and the Markdown report of ``rows``."""
+    csv_path = C.write_csv(C.output_path(out, "accuracy_vs_time", ".csv", tag), rows, machine)
+    png_path = plot(rows, C.output_path(out, "accuracy_vs_time", ".png", tag), machine)
+    md_path = write_report(rows, C.output_path(out, "accuracy_vs_time", ".md", tag), machine, png_path)
+    C.log(f"wrote {len(rows)} rows: {csv_path}, {md_path}" + (f", {png_path}" if png_path else ""))
 
 
 def merge(paths: list[Path], out: Path, tag: str | None) -> int:
@@ -343,12 +347,7 @@ def merge(paths: list[Path], out: Path, tag: str | None) -> int:
         f"{path.name} ({m.get('device')}, {m.get('date')}, lightfit {m.get('lightfit_commit')})"
         for path, m in zip(paths, machines)
     )
-    tag = tag or paths[-1].stem.removeprefix("accuracy_vs_time_")
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = C.write_csv(C.output_path(out, "accuracy_vs_time", ".csv", tag), rows, machine)
-    png_path = plot(rows, C.output_path(out, "accuracy_vs_time", ".png", tag), machine)
-    md_path = write_report(rows, C.output_path(out, "accuracy_vs_time", ".md", tag), machine, png_path)
-    C.log(f"merged {len(rows)} rows from {len(paths)} files: {csv_path}, {md_path}")
+    write_results(rows, out, tag or paths[-1].stem.removeprefix("accuracy_vs_time_"), machine)
     return 0
 
 
@@ -482,11 +481,7 @@ def plot(rows, path: Path, machine: dict):
     fig, axes = plt.subplots(
         len(metrics), len(names), figsize=(max(5.2 * len(names), 8.0), 4.2 * len(metrics)), squeeze=False
     )
-    def val(row, key):
-        value = row.get(key)
-        return (
-            float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
-        )
+    val = _number
 
     def usable(row, key):
         return np.isfinite(val(row, key)) and val(row, key) > 0

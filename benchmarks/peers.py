@@ -742,16 +742,14 @@ def main(argv=None) -> int:
     # `--only scipy,optax` and `--only opengl` ends with one complete Markdown file.
     fit_path = C.output_path(args.out, "peers", ".csv", tag)
     gl_path = C.output_path(args.out, "peers_opengl", ".csv", tag)
-    fit_rows: list[dict] = []
+    fit_rows = C.previous_rows(fit_path, args.append)
     if "scipy" in args.parts or "optax" in args.parts:
         fit_rows = C.merge_rows(
-            C.previous_rows(fit_path, args.append),
+            fit_rows,
             [dict(r, size=args.size, measured=machine["date"]) for r in fit_peers(args, args.parts, machine)],
             lambda r: (r.get("capture"), r.get("pixels"), r.get("method"), r.get("lr")),
         )
         C.write_csv(fit_path, fit_rows, machine)
-    elif args.append and fit_path.exists():
-        fit_rows = C.read_csv(fit_path)
     if fit_rows:
         sizes = sorted({str(r.get("size") or args.size) for r in fit_rows})
         shown = [r for r in fit_rows if r["method"] != "optax-adam" or r.get("best_lr")]
@@ -773,18 +771,14 @@ def main(argv=None) -> int:
         adam = [r for r in fit_rows if r["method"] == "optax-adam"]
         if adam:
             sections.append(("Adam learning-rate grid", C.markdown_table(adam, FIT_COLUMNS)))
-    gl_rows: list[dict] = []
-    info = None
+    gl_rows = C.previous_rows(gl_path, args.append)
+    info = gl_rows[0].get("gl") if gl_rows else None
     if "opengl" in args.parts:
-        gl_rows, info = opengl_peer(args, machine)
+        new_rows, info = opengl_peer(args, machine)
+        gl_rows = C.merge_rows(gl_rows, [dict(r, measured=machine["date"]) for r in new_rows],
+                               lambda r: (r.get("capture"), r.get("size"))) if new_rows else []
         if gl_rows:
-            gl_rows = C.merge_rows(C.previous_rows(gl_path, args.append),
-                                   [dict(r, measured=machine["date"]) for r in gl_rows],
-                                   lambda r: (r.get("capture"), r.get("size")))
             C.write_csv(gl_path, gl_rows, machine)
-    elif args.append and gl_path.exists():
-        gl_rows = C.read_csv(gl_path)
-        info = gl_rows[0].get("gl") if gl_rows else None
     if "opengl" in args.parts or gl_rows:
         sections.append(
             (
