@@ -4,10 +4,11 @@ Given photographs of an object whose mesh, camera and material are known, recove
 The public surface is re-exported here; modules are free to change behind it.
 """
 
-from lightfit.batch import BatchStats, fit_batch, fit_captures
 from lightfit.effects import Effects, traced_primitives, traced_terms
-from lightfit.fit import FitOptions, fit, fit_observations, fit_problem
+from lightfit.engine import solve_rig
+from lightfit.fitting import BatchStats, fit, fit_batch, fit_captures, fit_observations, fit_problem, prepare
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
+from lightfit.options import FitOptions
 from lightfit.params import FreeParameters, Parameterization
 from lightfit.problem import Observation, Problem, build_problem
 from lightfit.raster import GBuffer, Surface, concatenate_gbuffers, rasterize
@@ -29,7 +30,7 @@ from lightfit.scene import (
     intrinsics,
 )
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
-from lightfit.shading import area_light_samples, shade, shade_surface
+from lightfit.shading import area_light_samples, shade, shade_light, shade_surface
 from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 
 __version__ = "0.1.0"
@@ -39,7 +40,8 @@ __all__ = [
     "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material", "Mesh", "NoiseModel",
     "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor", "Surface", "area_light_axes",
     "area_light_samples", "build_problem", "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
-    "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "rasterize", "render", "render_gbuffer",
-    "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
+    "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "prepare", "rasterize", "render", "render_gbuffer",
+    "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light", "shade_surface",
+    "solve_rig", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",
 ]

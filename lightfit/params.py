@@ -101,6 +101,25 @@ class FreeParameters:
     def size(self) -> int:
         return sum(size for _, size in self.layout())
 
+    def block_slices(self) -> dict[str, slice]:
+        """Where each block of `layout` sits in ``theta``."""
+        slices, offset = {}, 0
+        for block, size in self.layout():
+            slices[block] = slice(offset, offset + size)
+            offset += size
+        return slices
+
+    def shading_dependencies(self, index: int) -> tuple[int, ...]:
+        """Entries of ``theta`` that light ``index``'s unit-intensity image depends on: its geometry and the
+        material's free parts (intensities only scale it)."""
+        slices = self.block_slices()
+        entries = []
+        for block, where in slices.items():
+            if block.startswith(f"lights[{index}].") and not block.endswith("intensity") \
+                    or block.startswith("material."):
+                entries.extend(range(where.start, where.stop))
+        return tuple(sorted(entries))
+
     def names(self) -> tuple[str, ...]:
         """One name per entry of ``theta``: e.g. ``lights[0].direction.u``, ``ambient.intensity.g``."""
         component = {2: ("u", "v"), 3: ("r", "g", "b"), 1: ("",)}
@@ -222,32 +241,37 @@ def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Floa
     return tuple(floored[:-1]), floored[-1]
 
 
-def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale
+                  ) -> tuple[Float[Array, " p"], Float[Array, " p"]]:
     """Per ``theta`` entry, for a parameterization anchored at ``rig``/``material``: the natural value (tilts
     0, since the direction is reported as a vector; intensities linear RGB; positions world units; ``n``;
     scales 1) and the factor from local units to natural units (degrees per radian for tilts, `intensity_scales`
-    for intensities, the value for the log-scales, ``length_scale`` for positions, ``n - 1`` for shininess)."""
-    values: list[float] = []
-    scale: list[float] = []
+    for intensities, the value for the log-scales, ``length_scale`` for positions, ``n - 1`` for shininess).
+    Jit-able (the engine computes them on the device)."""
+    dtype = material.kd.dtype
+    values: list = []
+    scale: list = []
 
     def add(value, factor):
-        values.extend(np.atleast_1d(np.asarray(value, np.float64)).tolist())
-        scale.extend(np.atleast_1d(np.asarray(factor, np.float64)).tolist())
+        values.append(jnp.broadcast_to(jnp.asarray(value, dtype), jnp.shape(jnp.asarray(factor, dtype))).reshape(-1))
+        scale.append(jnp.asarray(factor, dtype).reshape(-1))
 
     light_scales, ambient_scale = intensity_scales(rig)
     for index, light in enumerate(rig.lights):
         if isinstance(light, DirectionalLight):
-            add([0.0, 0.0], [np.degrees(1.0)] * 2)
+            add(jnp.zeros(2, dtype), jnp.full(2, np.degrees(1.0), dtype))
         else:
-            add(light.position if isinstance(light, PointLight) else light.center, [float(length_scale)] * 3)
+            add(light.position if isinstance(light, PointLight) else light.center,
+                jnp.full(3, 1.0, dtype) * length_scale)
         if free.held_intensity != index:
             add(light.intensity, light_scales[index])
     if free.ambient:
         add(rig.ambient.intensity, ambient_scale)
     if free.shininess:
-        add(material.shininess, float(material.shininess) - 1.0)
+        add(material.shininess, material.shininess - 1.0)
     for enabled in (free.ks, free.albedo_scale):
         if enabled:
-            add(1.0, 1.0)
-    return np.asarray(values), np.asarray(scale)
+            add(jnp.ones(1, dtype), jnp.ones(1, dtype))
+    if not values:
+        return jnp.zeros(0, dtype), jnp.zeros(0, dtype)
+    return jnp.concatenate(values), jnp.concatenate(scale)

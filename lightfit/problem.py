@@ -1,5 +1,10 @@
 """The fitting problem: foreground pixels of every view, rasterized once, with observations and weights.
 
+**Static shapes.** The pixel axis is padded to a bucket (`pixel_bucket`: 1024 pixels, then four steps per
+octave, so at most ~19% padding) with rows whose ``valid`` is False and whose weight is zero: captures with
+other pixel counts in the same bucket reuse every compiled program of the fit. For per-pixel shading the
+per-vertex surface is not carried (one dummy vertex), so meshes of any size share them too.
+
 Geometry and cameras are known, so each view is rasterized once and compacted to the pixels that carry
 information (foreground, inside the user's mask, not saturated); every solver iteration only re-shades that
 ``(P,)`` array.
@@ -24,20 +29,34 @@ from 0 and from full scale the two agree to float precision.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.effects import Effects
-from lightfit.numerics import clipped_normal_mean
-from lightfit.raster import GBuffer, concatenate_gbuffers, rasterize
-from lightfit.scene import Camera, InvalidSceneError, LightRig, Material, Mesh
+from lightfit.numerics import clipped_normal_mean, safe_divide
+from lightfit.raster import GBuffer, Surface, rasterize
+from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
-from lightfit.shading import shade
+from lightfit.shading import shade, shade_ambient, shade_light
 
-ROBUST_LOSSES = ("huber", "cauchy")
+# The smallest pixel bucket; above it, four buckets per octave (1, 1.25, 1.5, 1.75 times a power of two).
+MIN_PIXEL_BUCKET = 1024
+
+
+def pixel_bucket(num_pixels: int) -> int:
+    """The padded pixel count for ``num_pixels``: >= 1024, at most ~19% more than ``num_pixels``, one of a
+    few sizes per octave, so that captures of similar size compile once."""
+    if num_pixels <= MIN_PIXEL_BUCKET:
+        return MIN_PIXEL_BUCKET
+    octave = 2 ** int(math.floor(math.log2(num_pixels)))
+    step = octave // 4
+    return int(-(-num_pixels // step) * step)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,13 +83,16 @@ class Problem(eqx.Module):
     """Everything the residual needs; arrays are leaves, the structure is static.
 
     Attributes:
-        gbuffer: compacted G-buffer of all views, ``(P,)``.
-        observed: ``(P, 3)`` observed linear sensor values.
-        weights: ``(P, 3)`` inverse standard deviations (1 without a noise model).
+        gbuffer: compacted G-buffer of all views, ``(P,)`` (``P`` = the pixel bucket).
+        observed: ``(P, 3)`` observed linear sensor values (0 on padding rows).
+        weights: ``(P, 3)`` inverse standard deviations (1 without a noise model, 0 on padding rows).
+        valid: ``(P,)`` True for real pixels, False for padding rows.
         exposure: ``()`` sensor exposure.
         material: the known material (free parts are overridden by the parameterization).
         length_scale: ``()`` scene radius: the unit of position parameters.
-        view_index: ``(P,)`` which view each pixel came from.
+        center: ``(3,)`` the object's bounding-box center, world space (where candidate lights are placed
+            around and distances are measured from).
+        view_index: ``(P,)`` which view each pixel came from (-1 on padding rows).
         effects: the terms to trace (static).
         noise_known: whether ``weights`` came from a noise model (static).
     """
@@ -78,21 +100,29 @@ class Problem(eqx.Module):
     gbuffer: GBuffer
     observed: Float[Array, "P 3"]
     weights: Float[Array, "P 3"]
+    valid: Bool[Array, " P"]
     exposure: Float[Array, ""]
     material: Material
     length_scale: Float[Array, ""]
+    center: Float[Array, "3"]
     view_index: Int[Array, " P"]
     effects: Effects = eqx.field(static=True)
     noise_known: bool = eqx.field(static=True, default=False)
 
     @property
     def num_pixels(self) -> int:
+        """Rows of the pixel axis, padding included (the bucket)."""
         return int(self.observed.shape[0])
 
     @property
+    def num_used(self) -> int:
+        """Real (not padding) pixels."""
+        return int(np.count_nonzero(np.asarray(self.valid)))
+
+    @property
     def num_data(self) -> int:
-        """Number of scalar residuals (3 per pixel)."""
-        return 3 * self.num_pixels
+        """Number of scalar residuals that count (3 per real pixel)."""
+        return 3 * self.num_used
 
     def with_weights(self, weights: Float[Array, "P 3"]) -> Problem:
         return eqx.tree_at(lambda p: p.weights, self, weights)
@@ -104,19 +134,29 @@ class Problem(eqx.Module):
 
 @dataclasses.dataclass(frozen=True)
 class PixelLayout:
-    """Where the problem's pixels sit in the views' images (host data, for reports and plots)."""
+    """Where the problem's pixels sit in the views' images (host data, for reports and plots): view ``v``'s
+    pixels are rows ``offsets[v] : offsets[v] + len(pixel_index[v])`` of the problem."""
 
     heights: tuple[int, ...]
     widths: tuple[int, ...]
     pixel_index: tuple[np.ndarray, ...]  # flat indices into H * W, per view
     names: tuple[str, ...]
 
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        return tuple(int(x) for x in np.cumsum([0] + [len(i) for i in self.pixel_index])[:-1])
+
+
+def scene_bounds(mesh: Mesh) -> tuple[np.ndarray, float]:
+    """The mesh's bounding-box center ``(3,)`` and the radius of its bounding sphere about it (host)."""
+    vertices = np.asarray(mesh.vertices)
+    center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    return center, float(np.max(np.linalg.norm(vertices - center, axis=1)))
+
 
 def scene_radius(mesh: Mesh) -> float:
     """Radius of the mesh's bounding sphere about its bounding-box center (host)."""
-    vertices = np.asarray(mesh.vertices)
-    center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
-    return float(np.max(np.linalg.norm(vertices - center, axis=1)))
+    return scene_bounds(mesh)[1]
 
 
 def to_linear(pixels: np.ndarray, sensor: Sensor) -> np.ndarray:
@@ -124,10 +164,33 @@ def to_linear(pixels: np.ndarray, sensor: Sensor) -> np.ndarray:
     return srgb_to_linear_np(pixels) if sensor.srgb else np.asarray(pixels, dtype=np.float64)
 
 
+@functools.partial(jax.jit, static_argnames=("keep_vertices",))
+def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, keep_vertices: bool) -> GBuffer:
+    """The rows ``index`` (flat pixel indices into the views' images laid end to end) of all views' G-buffers
+    as one ``(P,)`` G-buffer. One compiled gather per (view shapes, bucket): no eager ops per pixel count."""
+    offsets = np.cumsum([0] + [g.vertex_surface.position.shape[0] for g in gbuffers])[:-1]
+    per_pixel = []
+    for gbuffer, offset in zip(gbuffers, offsets):
+        shifted = eqx.tree_at(lambda g: g.vertex_ids, gbuffer, gbuffer.vertex_ids + int(offset))
+        fields = (shifted.mask, shifted.depth, shifted.triangle_id, shifted.barycentrics, shifted.vertex_ids,
+                  shifted.front_facing, shifted.surface)
+        per_pixel.append(jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), fields))
+    flat = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0)[index], *per_pixel)
+    mask, depth, triangle_id, barycentrics, vertex_ids, front_facing, surface = flat
+    if keep_vertices:
+        vertex_surface = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0),
+                                                *[g.vertex_surface for g in gbuffers])
+    else:  # per-pixel shading never reads it: one dummy vertex keeps the shapes mesh-independent
+        vertex_ids = jnp.zeros_like(vertex_ids)
+        vertex_surface = jax.tree_util.tree_map(lambda x: jnp.zeros((1,) + x.shape[1:], x.dtype),
+                                                gbuffers[0].vertex_surface)
+    return GBuffer(mask, depth, triangle_id, barycentrics, vertex_ids, front_facing, surface, vertex_surface)
+
+
 def build_problem(mesh: Mesh, material: Material, observations: list[Observation], effects: Effects,
                   sensor: Sensor, noise: NoiseModel | None = None, *, pixel_fraction: float = 1.0,
                   seed: int = 0) -> tuple[Problem, PixelLayout]:
-    """Rasterize every view once and gather the usable pixels into one `Problem`.
+    """Rasterize every view once and gather the usable pixels into one `Problem`, padded to its bucket.
 
     Args:
         pixel_fraction: keep this fraction of usable pixels (a random subset, fixed by ``seed``): a knob that
@@ -139,8 +202,9 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
     if not 0 < pixel_fraction <= 1:
         raise InvalidSceneError(f"fit: pixel_fraction must be in (0, 1], got {pixel_fraction}")
     rng = np.random.default_rng(seed)
-    gbuffers, observed, view_index, indices = [], [], [], []
-    for number, view in enumerate(observations):
+    gbuffers, observed, indices, flat_index = [], [], [], []
+    offset = 0
+    for view in observations:
         camera = view.camera
         expected = (camera.height, camera.width, 3)
         if view.pixels.shape != expected:
@@ -155,32 +219,43 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
         if pixel_fraction < 1:
             keep = max(1, int(round(pixel_fraction * len(index))))
             index = np.sort(rng.choice(index, size=keep, replace=False)) if len(index) else index
-        compact, index = gbuffer.compact(index)
         values = to_linear(view.pixels, sensor).reshape(-1, 3)[index]
         if not np.all(np.isfinite(values)):
             raise InvalidSceneError(f"{view.name}: {int(np.sum(~np.isfinite(values).all(axis=1)))} foreground "
                                     "pixels are NaN or infinite")
-        gbuffers.append(compact)
+        gbuffers.append(gbuffer)
         observed.append(values)
-        view_index.append(np.full(len(index), number))
         indices.append(index)
+        flat_index.append(index + offset)
+        offset += camera.height * camera.width
     total = sum(len(index) for index in indices)
     if total == 0:
         raise InvalidSceneError("fit: no usable pixel in any view (object not visible, masked out or saturated)")
+    size = pixel_bucket(total)
     dtype = mesh.vertices.dtype
-    observed_all = np.concatenate(observed)
+    padding = size - total
+    observed_all = np.concatenate(observed + [np.zeros((padding, 3))])
+    valid = np.arange(size) < total
     if noise is not None:
-        weights = 1.0 / np.sqrt(np.asarray(noise.linear_variance(jnp.asarray(observed_all, dtype))))
+        weights = 1.0 / np.sqrt(noise.linear_variance_np(observed_all))
     else:
         weights = np.ones_like(observed_all)
+    weights[~valid] = 0.0
+    view_index = np.concatenate([np.full(len(index), number) for number, index in enumerate(indices)]
+                                + [np.full(padding, -1)])
+    index_all = np.concatenate(flat_index + [np.zeros(padding, np.int64)])
+    center, radius = scene_bounds(mesh)
     problem = Problem(
-        gbuffer=concatenate_gbuffers(gbuffers),
+        gbuffer=_compact_views(tuple(gbuffers), jnp.asarray(index_all, jnp.int32),
+                               keep_vertices=effects.shading == "vertex"),
         observed=jnp.asarray(observed_all, dtype),
         weights=jnp.asarray(weights, dtype),
+        valid=jnp.asarray(valid),
         exposure=jnp.asarray(sensor.exposure, dtype),
         material=material,
-        length_scale=jnp.asarray(scene_radius(mesh), dtype),
-        view_index=jnp.asarray(np.concatenate(view_index), jnp.int32),
+        length_scale=jnp.asarray(radius, dtype),
+        center=jnp.asarray(center, dtype),
+        view_index=jnp.asarray(view_index, jnp.int32),
         effects=effects,
         noise_known=noise is not None,
     )
@@ -205,15 +280,89 @@ def model_values(problem: Problem, rig: LightRig, material: Material) -> jnp.nda
     return problem.exposure * shade(problem.gbuffer, rig, material, problem.effects)
 
 
+def noise_std(problem: Problem) -> jnp.ndarray:
+    """``(P, 3)`` noise standard deviation per residual (0 on padding rows, where nothing is noisy)."""
+    return safe_divide(1.0, problem.weights)
+
+
+def whiten(problem: Problem, predicted: jnp.ndarray, robust: str | None, robust_scale: float) -> jnp.ndarray:
+    """Whitened (and optionally robustified) residuals ``(P, 3)`` of predicted linear values ``(P, 3)``."""
+    if problem.noise_known:  # the mean of a reading clipped at 0 and kept below the top (module docstring)
+        predicted = clipped_normal_mean(predicted, noise_std(problem))
+    r = problem.weights * (predicted - problem.observed)
+    if robust is not None:
+        r = r * _robust_factor(r, robust, robust_scale)
+    return r
+
+
 def residuals(theta: jnp.ndarray, args) -> jnp.ndarray:
     """Whitened (and optionally robustified) residuals ``(3 P,)`` at ``theta``; ``args = (problem, param,
     robust, robust_scale)``."""
     problem, param, robust, robust_scale = args
     rig, material = param.unpack(theta)
-    predicted = model_values(problem, rig, material)
-    if problem.noise_known:  # the mean of a reading clipped at 0 and kept below the top (module docstring)
-        predicted = clipped_normal_mean(predicted, 1.0 / problem.weights)
-    r = problem.weights * (predicted - problem.observed)
+    return whiten(problem, model_values(problem, rig, material), robust, robust_scale).reshape(-1)
+
+
+def _diagonal_derivative(fn, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Value and elementwise derivative of an elementwise ``fn`` at ``x`` (one forward pass)."""
+    return jax.jvp(fn, (x,), (jnp.ones_like(x),))
+
+
+def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: str | None = None,
+                           robust_scale: float = 3.0) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Whitened residuals ``(3 P,)`` and their Jacobian ``(3 P, p)`` at ``theta``, using the model's structure.
+
+    The image is ``exposure * (sum_k I_k * c_k + Ia * a)``: ``c_k`` is light ``k``'s image at unit intensity
+    (it depends on the light's geometry and the free material parts only), ``a = ka * albedo`` the ambient
+    image. So the intensity and ambient columns are those images times ``dI/dtheta`` (closed form, no
+    differentiation of the shader), and forward mode runs only over each light's own geometry and the
+    material: ``sum_k (g_k + m)`` tangents through one light each, instead of ``p`` through every light.
+    The clipped-reading mean and the robust loss act per residual, so they scale rows. Equals
+    ``jax.jacfwd(residuals)`` (tested).
+    """
+    free = param.free
+    rig, material = param.unpack(theta)
+    effects = problem.effects
+    gbuffer = problem.gbuffer
+    model = jnp.zeros_like(problem.observed)
+    jacobian = jnp.zeros(problem.observed.shape + (free.size,), problem.observed.dtype)
+
+    def intensity_of(index):
+        def intensity(t):
+            unpacked = param.unpack(t)[0]
+            return unpacked.ambient.intensity if index is None else unpacked.lights[index].intensity
+        return intensity
+
+    for index, light in enumerate(rig.lights):
+        dependencies = free.shading_dependencies(index)
+
+        def unit_image(t, index=index):
+            lights, mat = param.unpack(t)
+            unit = eqx.tree_at(lambda li: li.intensity, lights.lights[index], jnp.ones(3, t.dtype))
+            return shade_light(gbuffer, unit, mat, effects)
+
+        if dependencies:
+            tangents = jnp.eye(free.size, dtype=theta.dtype)[np.asarray(dependencies)]
+            image, image_jacobian = jax.vmap(lambda v: jax.jvp(unit_image, (theta,), (v,)),
+                                             out_axes=(None, -1))(tangents)
+            jacobian = jacobian.at[..., np.asarray(dependencies)].add(light.intensity[:, None] * image_jacobian)
+        else:
+            image = unit_image(theta)
+        intensity_jacobian = jax.jacfwd(intensity_of(index))(theta)  # (3, p)
+        model = model + light.intensity * image
+        jacobian = jacobian + image[..., None] * intensity_jacobian
+    if effects.ambient:
+        ambient_image = shade_ambient(gbuffer, AmbientLight(jnp.ones(3, theta.dtype)), material, effects)
+        model = model + rig.ambient.intensity * ambient_image
+        jacobian = jacobian + ambient_image[..., None] * jax.jacfwd(intensity_of(None))(theta)
+    model = problem.exposure * model
+    jacobian = problem.exposure * jacobian
+    if problem.noise_known:
+        model, slope = _diagonal_derivative(lambda x: clipped_normal_mean(x, noise_std(problem)), model)
+        jacobian = slope[..., None] * jacobian
+    r = problem.weights * (model - problem.observed)
+    jacobian = problem.weights[..., None] * jacobian
     if robust is not None:
-        r = r * _robust_factor(r, robust, robust_scale)
-    return r.reshape(-1)
+        r, slope = _diagonal_derivative(lambda x: x * _robust_factor(x, robust, robust_scale), r)
+        jacobian = slope[..., None] * jacobian
+    return r.reshape(-1), jacobian.reshape(-1, free.size)

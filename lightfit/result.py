@@ -66,6 +66,9 @@ class FitResult:
         time_s: wall time of the whole fit (rasterization and compilation included).
         solver, linear_solver, precision: how it was solved.
         history: cost after each step of the final solve, when recorded.
+        misfit_ratio: how far the residuals are from noise (`lightfit.engine.misfit_ratio`: the reduced
+            chi-square with a noise model, else the residual variance over a noise variance estimated from
+            neighbouring pixels); ~1 when the model explains the photos.
     """
 
     rig: LightRig
@@ -94,6 +97,7 @@ class FitResult:
     precision: str
     noise_known: bool
     history: np.ndarray | None = None
+    misfit_ratio: float = float("nan")
 
     @property
     def nvarys(self) -> int:

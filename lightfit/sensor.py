@@ -104,14 +104,27 @@ class NoiseModel:
         Shot and read noise add in the linear domain; uniform quantization noise (``step^2 / 12``) happens on
         the encoded value and maps back through the slope of the sRGB decoding curve.
         """
-        linear = jnp.clip(jnp.asarray(linear), 0.0, 1.0)
-        variance = self.gain * linear + self.read_sigma ** 2
-        step = self.quantization_step
-        if step:
-            if self.srgb:
-                encoded = linear_to_srgb(linear)
-                slope = jax.vmap(jax.grad(lambda e: srgb_to_linear(e)))(encoded.reshape(-1)).reshape(encoded.shape)
-            else:
-                slope = jnp.ones_like(linear)
-            variance = variance + (step ** 2 / 12.0) * slope ** 2
-        return variance
+        return self.variance_of(linear, self.gain, self.read_sigma, self.quantization_step, self.srgb, jnp)
+
+    def linear_variance_np(self, linear: np.ndarray) -> np.ndarray:
+        """Host (NumPy, float64) version of `linear_variance`."""
+        return self.variance_of(np.asarray(linear, np.float64), self.gain, self.read_sigma, self.quantization_step,
+                                self.srgb, np)
+
+    @staticmethod
+    def variance_of(linear, gain, read_sigma, quantization_step, srgb: bool, xp=jnp):
+        """`linear_variance` with the calibration as values (arrays under ``jit``: one compiled fit serves
+        captures with different noise levels); ``xp`` is ``jax.numpy`` or ``numpy``."""
+        linear = xp.clip(linear, 0.0, 1.0)
+        variance = gain * linear + read_sigma ** 2
+        if srgb:
+            slope = srgb_decode_slope(linear_to_srgb_np(linear) if xp is np else linear_to_srgb(linear), xp)
+        else:
+            slope = 1.0
+        return variance + (quantization_step ** 2 / 12.0) * slope ** 2
+
+
+def srgb_decode_slope(encoded, xp=jnp):
+    """``d srgb_to_linear / d encoded`` at ``encoded`` in ``[0, 1]`` (``xp``: ``jax.numpy`` or ``numpy``)."""
+    power = (2.4 / 1.055) * ((xp.maximum(encoded, _SRGB_ENCODED_KNEE) + 0.055) / 1.055) ** 1.4
+    return xp.where(encoded <= _SRGB_ENCODED_KNEE, 1.0 / 12.92, power)

@@ -73,7 +73,7 @@ def _area(light: AreaLight, surface: Surface, kd, material, effects):
     offset = points - surface.position[..., None, :]  # (..., S, 3)
     to_light = safe_normalize(offset)
     with jax.named_scope("attenuation"):
-        squared_distance = jnp.sum(offset * offset, axis=-1)
+        squared_distance = dot(offset, offset)
         cos_emit = positive_part(-dot(to_light, emitter_normal))
         weight = cell_area * safe_divide(cos_emit, squared_distance)  # (..., S)
     expand = (lambda x: x[..., None, :])
@@ -85,17 +85,26 @@ def _area(light: AreaLight, surface: Surface, kd, material, effects):
 _LIGHT_TERMS = {"directional": _directional, "point": _point, "area": _area}
 
 
+def _light_radiance(light, surface: Surface, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+    """Radiance ``(..., 3)`` that one light (with its intensity) reflects toward the camera at ``surface``."""
+    kd = material.kd * surface.albedo
+    with jax.named_scope(light.kind):
+        return _LIGHT_TERMS[light.kind](light, surface, kd, material, effects)
+
+
+def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Float[Array, "... 3"]:
+    with jax.named_scope("ambient"):
+        return material.ka * rig.ambient.intensity * surface.albedo
+
+
 def shade_surface(surface: Surface, rig: LightRig, material: Material, effects: Effects) -> Float[Array, "... 3"]:
     """Outgoing linear radiance ``(..., 3)`` toward the camera at each point of ``surface``."""
     effects.check_rig(rig)
-    kd = material.kd * surface.albedo
     radiance = jnp.zeros_like(surface.position)
     if effects.ambient:
-        with jax.named_scope("ambient"):
-            radiance = radiance + material.ka * rig.ambient.intensity * surface.albedo
+        radiance = radiance + _ambient_radiance(surface, rig, material)
     for light in rig.lights:
-        with jax.named_scope(light.kind):
-            radiance = radiance + _LIGHT_TERMS[light.kind](light, surface, kd, material, effects)
+        radiance = radiance + _light_radiance(light, surface, material, effects)
     return radiance
 
 
@@ -105,9 +114,32 @@ def shade(gbuffer: GBuffer, rig: LightRig, material: Material, effects: Effects)
     ``effects.shading == "pixel"`` lights every pixel's own point and normal (Phong shading);
     ``"vertex"`` lights the mesh vertices and interpolates their colors with the barycentrics (Gouraud).
     """
+    return _on_gbuffer(gbuffer, lambda surface: shade_surface(surface, rig, material, effects), effects)
+
+
+def shade_light(gbuffer: GBuffer, light, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+    """The radiance ``(..., 3)`` of one light alone (with its own intensity) on a G-buffer, 0 on background.
+
+    The shaded image is linear in every intensity: ``shade = ambient term + sum of shade_light`` over the
+    rig's lights, which is what the fit's closed-form intensities and analytic Jacobian columns use. The
+    ambient term is `shade_ambient`. ``effects.light_kinds`` is not checked here (one light of any kind).
+    """
+    return _on_gbuffer(gbuffer, lambda surface: _light_radiance(light, surface, material, effects), effects)
+
+
+def shade_ambient(gbuffer: GBuffer, ambient, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+    """The ambient term ``ka * albedo * Ia`` ``(..., 3)`` on a G-buffer (zeros when ``effects.ambient`` is
+    off, so a scene without ambient light traces none), 0 on background."""
+    if not effects.ambient:
+        return jnp.zeros_like(gbuffer.surface.position)
+    rig = LightRig((), ambient)
+    return _on_gbuffer(gbuffer, lambda surface: _ambient_radiance(surface, rig, material), effects)
+
+
+def _on_gbuffer(gbuffer: GBuffer, shade_points, effects: Effects) -> Float[Array, "... 3"]:
     if effects.shading == "pixel":
-        radiance = shade_surface(gbuffer.surface, rig, material, effects)
+        radiance = shade_points(gbuffer.surface)
     else:
-        vertex_radiance = shade_surface(gbuffer.vertex_surface, rig, material, effects)
+        vertex_radiance = shade_points(gbuffer.vertex_surface)
         radiance = jnp.einsum("...k,...kc->...c", gbuffer.barycentrics, vertex_radiance[gbuffer.vertex_ids])
     return jnp.where(gbuffer.mask[..., None], radiance, 0.0)

@@ -1,8 +1,10 @@
-"""Uncertainty: covariance from the whitened Jacobian, the Cramér–Rao bound, and identifiability in words.
+"""Uncertainty in words: a `FitResult` from the engine's numbers, the Cramér–Rao bound, identifiability flags.
 
-At the solution the parameterization is re-anchored (``theta = 0`` there), so the covariance of ``theta`` is
-in local units: radians for direction tilts, relative units for intensities and ``n - 1``, scene radii for
-positions. `lightfit.params.natural_units` turns their square roots into natural standard errors.
+The engine (`lightfit.engine`) re-anchors the parameterization at the solution (``theta = 0`` there) and
+computes the covariance of ``theta`` on the device, in local units: radians for direction tilts, relative
+units for intensities and ``n - 1``, scene radii for positions; ``factor`` (`lightfit.params.natural_units`)
+turns their square roots into natural standard errors. This module only formats: standard errors,
+correlations, status words and flags, on the host.
 
 With residuals whitened by the noise model, ``J^T J`` is the Fisher information and its (pseudo-)inverse the
 covariance; evaluated at the true parameters it is the Cramér–Rao bound. Without a noise model the residuals
@@ -15,81 +17,16 @@ import dataclasses
 import functools
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lightfit.init import lit_fraction, unit_direction_toward
+from lightfit.engine import NoiseParameters, assess_solution, covariance_from_jacobian
 from lightfit.params import FreeParameters, Parameterization, natural_units
-from lightfit.problem import Problem, model_values, residuals
+from lightfit.problem import Problem, model_values, residuals_and_jacobian
 from lightfit.result import FitResult, status_text
-from lightfit.scene import LightRig, Material
+from lightfit.scene import DirectionalLight, LightRig, Material, PointLight
 from lightfit.sensor import NoiseModel
-
-# Singular values of the whitened Jacobian below this fraction of the largest span the null space.
-RCOND = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-9}
-# A parameter whose squared loading on the null space exceeds this is reported as not constrained.
-NULL_LOADING = 0.5
-
-
-@dataclasses.dataclass(frozen=True)
-class Covariance:
-    """Covariance of local parameters from a Jacobian.
-
-    Attributes:
-        matrix: ``(p, p)`` covariance (pseudo-inverse on the identifiable subspace).
-        singular_values: of the column-equilibrated whitened Jacobian, descending.
-        rank: numerical rank.
-        unconstrained: ``(p,)`` bool, parameters that load mainly on the null space.
-    """
-
-    matrix: np.ndarray
-    singular_values: np.ndarray
-    rank: int
-    unconstrained: np.ndarray
-
-    @property
-    def std(self) -> np.ndarray:
-        """Standard errors (from the pseudo-inverse; meaningless where ``unconstrained``)."""
-        return np.sqrt(np.clip(np.diag(self.matrix), 0.0, None))
-
-    @property
-    def correlation(self) -> np.ndarray:
-        std = np.sqrt(np.clip(np.diag(self.matrix), 0.0, None))
-        outer = np.outer(std, std)
-        corr = np.divide(self.matrix, outer, out=np.zeros_like(self.matrix), where=outer > 0)
-        np.fill_diagonal(corr, 1.0)
-        return np.clip(corr, -1.0, 1.0)
-
-
-def covariance_from_jacobian(jacobian: np.ndarray, *, scale: float = 1.0, rcond: float | None = None) -> Covariance:
-    """``scale * (J^T J)^+`` from the whitened Jacobian ``(N, p)`` via an SVD in float64.
-
-    The rank is decided on the column-equilibrated Jacobian ``J D^-1`` (``D`` its column norms), so that what
-    counts as "not constrained" is a linear dependence between parameters, not a parameter measured in small
-    units: an intensity anchored at its floor (a log-parameter near zero) has a column ~1e-8 of the others and
-    fell below ``rcond`` in raw units, reported "not constrained" with an error bar of ~0, although the data
-    pin it to ``0 +- sigma``. Columns that are exactly zero (a light that reaches no pixel) stay in the null
-    space. ``singular_values`` are those of the equilibrated Jacobian.
-    """
-    jacobian = np.asarray(jacobian)
-    if rcond is None:
-        rcond = RCOND.get(jacobian.dtype, 1e-9)
-    jacobian = jacobian.astype(np.float64)
-    p = jacobian.shape[1]
-    if not np.all(np.isfinite(jacobian)):
-        return Covariance(np.zeros((p, p)), np.zeros(p), 0, np.ones(p, bool))
-    norms = np.sqrt(np.sum(jacobian ** 2, axis=0))
-    seen = norms > 1e-30
-    column = np.where(seen, norms, 1.0)
-    _, s, vt = np.linalg.svd(jacobian / column, full_matrices=False)
-    keep = s > rcond * (s[0] if len(s) and s[0] > 0 else 1.0)
-    v_keep, v_null = vt[keep].T, vt[~keep].T
-    matrix = scale * ((v_keep / s[keep] ** 2) @ v_keep.T) / np.outer(column, column)
-    loading = np.sum(v_null ** 2, axis=1) if v_null.size else np.zeros(p)
-    return Covariance(matrix, s, int(keep.sum()), (loading > NULL_LOADING) | ~seen)
-
 
 # Thresholds for the plain-words flags.
 _UNLIT_FRACTION = 0.005  # a light that lights fewer of the visible pixels than this is "behind the object"
@@ -105,17 +42,24 @@ _UNDETECTED_DELTA_CHI2 = 22.46
 _LOOSE_DISTANCE = 0.5
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _residuals_and_jacobian(problem: Problem, param: Parameterization, robust, robust_scale):
-    args = (problem, param, robust, robust_scale)
-    theta = param.zeros()
-    return residuals(theta, args), jax.jacfwd(residuals)(theta, args)
+def _direction_toward(light, center: np.ndarray) -> np.ndarray:
+    """Unit direction from ``center`` toward ``light`` (host)."""
+    if isinstance(light, DirectionalLight):
+        vector = np.asarray(light.direction, np.float64)
+    else:
+        target = light.position if isinstance(light, PointLight) else light.center
+        vector = np.asarray(target, np.float64) - center
+    norm = np.linalg.norm(vector)
+    return vector / norm if norm > 0 else vector
 
 
-def _local_jacobian(problem: Problem, param: Parameterization, robust, robust_scale) -> tuple[np.ndarray, np.ndarray]:
-    """Whitened residuals ``(N,)`` and their Jacobian ``(N, p)`` at the anchor, forward mode (p is small)."""
-    r, jac = _residuals_and_jacobian(problem, param, robust, robust_scale)
-    return np.asarray(r), np.asarray(jac)
+def correlation_of(covariance: np.ndarray) -> np.ndarray:
+    """Correlation matrix of a covariance (1 on the diagonal, 0 where a variance is 0)."""
+    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    outer = np.outer(std, std)
+    corr = np.divide(covariance, outer, out=np.zeros_like(covariance), where=outer > 0)
+    np.fill_diagonal(corr, 1.0)
+    return np.clip(corr, -1.0, 1.0)
 
 
 def _direction_std(names, std, free: FreeParameters) -> tuple[float | None, ...]:
@@ -138,35 +82,26 @@ def _intensity_correlation(names, correlation, i: int, j: int) -> float:
     return max(float(correlation[names.index(a), names.index(b)]) for a, b in pairs)
 
 
-def _chi2(problem: Problem, free: FreeParameters, rig: LightRig, material: Material) -> float:
-    """Plain (not robustified) chi-square of ``rig``/``material``, through the compiled residual Jacobian."""
-    r, _ = _local_jacobian(problem, Parameterization.anchored(rig, material, free, problem.length_scale), None, 0.0)
-    return float(np.sum(np.asarray(r, np.float64) ** 2))
-
-
-def _flags(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, names, values, std,
-           constrained, correlation, reduced_chi2) -> tuple[str, ...]:
+def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, std, constrained, correlation,
+           reduced_chi2, noise_known: bool) -> tuple[str, ...]:
+    """Identifiability warnings in plain words, from the engine's numbers (host formatting only)."""
     flags = []
     explained = set()
-    center = jnp.mean(problem.gbuffer.vertex_surface.position, axis=0)
+    center = np.asarray(numbers["center"], np.float64)
     for index, light in enumerate(rig.lights):
-        if lit_fraction(problem, light) < _UNLIT_FRACTION:
+        if float(numbers["lit_fraction"][index]) < _UNLIT_FRACTION:
             flags.append(f"lights[{index}] ({light.kind}) lights none of the visible pixels (it is behind the "
                          "object): its direction and intensity are not constrained")
             explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     covariance = correlation * np.outer(std, std)
-    chi2_on = None
+    chi2_on = float(numbers["chi2_plain"])
     for index, light in enumerate(rig.lights):
         if free.held_intensity == index or f"lights[{index}].intensity.r" in explained:
             continue
         # Likelihood ratio for "this light is off" (unweighted residuals: in units of the reduced chi-square).
         # Not the intensity's own error bar: a point light far away has an intensity error bar as large as
         # its value (intensity trades against distance) while it lights the whole object.
-        if chi2_on is None:
-            chi2_on = _chi2(problem, free, rig, material)
-        off = LightRig([eqx.tree_at(lambda li: li.intensity, li, jnp.zeros_like(li.intensity)) if i == index
-                        else li for i, li in enumerate(rig.lights)], rig.ambient)
-        delta = (_chi2(problem, free, off, material) - chi2_on) / (1.0 if problem.noise_known else reduced_chi2)
+        delta = (float(numbers["chi2_off"][index]) - chi2_on) / (1.0 if noise_known else reduced_chi2)
         if delta >= _UNDETECTED_DELTA_CHI2:
             continue
         where = "direction" if light.kind == "directional" else "position"
@@ -200,10 +135,11 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
                          f"away, {detail}): its distance is not constrained, only its direction and its "
                          "irradiance at the object (it acts as a directional light)")
             explained.update(name for name in names if name.startswith(f"lights[{index}]."))
-    directions = [np.asarray(unit_direction_toward(light, center)) for light in rig.lights]
+    directions = [_direction_toward(light, center) for light in rig.lights]
     for i in range(len(directions)):
         for j in range(i + 1, len(directions)):
-            angle = np.degrees(np.arccos(np.clip(directions[i] @ directions[j], -1.0, 1.0)))
+            angle = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(directions[i], directions[j])),
+                                                directions[i] @ directions[j])))
             # Seen by the data: their intensities trade one for one in every channel. The fitted angle alone misses
             # lights 1 degree apart when the fit parks one of them a few degrees off at a small intensity.
             rho = _intensity_correlation(names, correlation, i, j)
@@ -230,50 +166,75 @@ def _flags(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
                     and names[i] not in explained and names[j] not in explained:
                 flags.append(f"{names[i]} and {names[j]} are almost fully correlated (rho = {correlation[i, j]:+.3f}):"
                              " only a combination of them is constrained")
-    if problem.noise_known and reduced_chi2 > _BAD_REDUCED_CHI2:
+    if noise_known and reduced_chi2 > _BAD_REDUCED_CHI2:
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
                      "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
     return tuple(flags)
 
 
-def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, *, options,
-           status_index: int, steps: int, starts: int, start_time: float,
-           history: np.ndarray | None = None) -> FitResult:
-    """Covariance, standard errors and flags at a solution; assembles the `FitResult`."""
-    length_scale = float(problem.length_scale)
-    param = Parameterization.anchored(rig, material, free, problem.length_scale)
-    rig, material = param.unpack(param.zeros())  # the anchored (floored, normalized) solution itself
-    r, jac = _local_jacobian(problem, param, options.robust, options.robust_scale)
+def _finite_tree(tree):
+    return jax.tree_util.tree_map(lambda x: np.nan_to_num(np.asarray(x), nan=0.0, posinf=0.0, neginf=0.0)
+                                  if np.issubdtype(np.asarray(x).dtype, np.floating) else x, tree)
+
+
+def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_known: bool, precision: str,
+                       time_s: float, held: tuple[str, ...] = ()) -> FitResult:
+    """A `FitResult` from one member's engine numbers (host NumPy leaves: `EngineOutput` fields plus
+    ``center``): standard errors, correlations, status and flags in words."""
     names = free.names()
-    ndata, nvarys = r.size, len(names)
-    nfree = max(ndata - nvarys, 1)
-    chi2 = float(np.sum(np.asarray(r, np.float64) ** 2))
+    rig, material = numbers["rig"], numbers["material"]
+    covariance = np.asarray(numbers["covariance"], np.float64)
+    values = np.asarray(numbers["values"], np.float64)
+    factor = np.asarray(numbers["factor"], np.float64)
+    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * np.abs(factor)
+    constrained = ~np.asarray(numbers["unconstrained"], bool)
+    correlation = correlation_of(covariance)
+    ndata = int(numbers["ndata"])
+    nfree = max(ndata - len(names), 1)
+    chi2 = float(numbers["chi2"])
     reduced = chi2 / nfree
-    finite = bool(np.isfinite(chi2) and np.all(np.isfinite(jac)))
-    covariance = covariance_from_jacobian(jac, scale=1.0 if problem.noise_known else reduced)
-    values, factor = natural_units(rig, material, free, length_scale)
-    std = covariance.std * np.abs(factor)
-    constrained = ~covariance.unconstrained
-    correlation = covariance.correlation
-    status, success = status_text(status_index)
-    if finite and np.all(np.isfinite(values)):
-        flags = _flags(problem, free, rig, material, names, values, std, constrained, correlation, reduced)
+    status, success = status_text(int(numbers["status"]))
+    history = None
+    if options.record_history:
+        history = np.asarray(numbers["history"], np.float64)[:int(numbers["history_length"])]
+    if bool(numbers["finite"]) and np.all(np.isfinite(values)) and np.all(np.isfinite(covariance)):
+        flags = _flags(numbers, free, rig, names, values, std, constrained, correlation, reduced, noise_known)
     else:
         # Keep the result free of NaN/Inf: zeros with a status and a flag that say what happened.
         status, success = "non-finite values met", False
         values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
         std = np.nan_to_num(std, nan=0.0, posinf=0.0, neginf=0.0)
+        covariance = np.nan_to_num(covariance, nan=0.0, posinf=0.0, neginf=0.0)
         chi2 = reduced = 0.0
-        rig, material = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
-                                               if jnp.issubdtype(x.dtype, jnp.floating) else x, (rig, material))
+        rig, material = _finite_tree((rig, material))
         flags = ("the residuals or their Jacobian are not finite at the solution: nothing is constrained",)
+    rig, material = jax.tree_util.tree_map(jnp.asarray, (rig, material))
     return FitResult(
         rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,
-        covariance=covariance.matrix, correlation=correlation, direction_std_deg=_direction_std(names, std, free),
-        cost=0.5 * chi2, chi2=chi2, reduced_chi2=reduced, ndata=int(ndata), nfree=int(nfree), status=status,
-        success=success, steps=int(steps), starts=int(starts), flags=flags, held=(),
-        time_s=time.perf_counter() - start_time, solver=options.solver, linear_solver=options.linear_solver,
-        precision=str(np.dtype(problem.observed.dtype)), noise_known=problem.noise_known, history=history)
+        covariance=covariance, correlation=correlation, direction_std_deg=_direction_std(names, std, free),
+        cost=0.5 * chi2, chi2=chi2, reduced_chi2=reduced, ndata=ndata, nfree=int(nfree), status=status,
+        success=success, steps=int(numbers["steps"]), starts=int(numbers["starts"]), flags=flags, held=held,
+        time_s=float(time_s), solver=options.solver, linear_solver=options.linear_solver, precision=precision,
+        noise_known=noise_known, history=history, misfit_ratio=float(numbers["misfit"]))
+
+
+@functools.partial(jax.jit, static_argnames=("free", "options"))
+def _assess_jit(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, options):
+    return assess_solution(problem, free, rig, material, options)
+
+
+def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, *, options,
+           status_index: int, steps: int, starts: int, start_time: float,
+           history: np.ndarray | None = None) -> FitResult:
+    """A `FitResult` at a given solution (covariance, standard errors and flags there), outside the engine:
+    for solutions found by other means (tests, Monte-Carlo studies)."""
+    numbers = jax.device_get(_assess_jit(problem, free, rig, material, dataclasses.replace(
+        options, record_history=False)))
+    numbers = dict(numbers, status=status_index, steps=steps, starts=starts, center=np.asarray(problem.center))
+    result = result_from_output(numbers, free, options=dataclasses.replace(options, record_history=False),
+                                noise_known=problem.noise_known, precision=str(np.dtype(problem.observed.dtype)),
+                                time_s=time.perf_counter() - start_time)
+    return dataclasses.replace(result, history=history) if history is not None else result
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,17 +254,29 @@ class CramerRaoBound:
     direction_std_deg: tuple[float | None, ...]
 
 
+@functools.partial(jax.jit, static_argnames=("free", "srgb"))
+def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, noise_values, srgb):
+    param = Parameterization.anchored(rig, material, free, problem.length_scale)
+    rig, material = param.unpack(param.zeros())
+    if noise_values is not None:
+        noise = NoiseParameters(*noise_values, srgb=srgb)
+        problem = problem.with_weights(noise.weights(model_values(problem, rig, material)) * problem.valid[:, None])
+    _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
+    covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
+    _, factor = natural_units(rig, material, free, problem.length_scale)
+    return covariance, factor
+
+
 def cramer_rao_bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
                      noise: NoiseModel | None = None) -> CramerRaoBound:
     """The bound for the true ``rig``/``material``: inverse Fisher information ``(J^T J)^-1`` with residuals
     whitened by ``noise`` evaluated at the true model (or by the problem's weights when ``noise`` is None)."""
-    param = Parameterization.anchored(rig, material, free, problem.length_scale)
-    rig, material = param.unpack(param.zeros())
-    if noise is not None:
-        problem = problem.with_weights(1.0 / jnp.sqrt(noise.linear_variance(model_values(problem, rig, material))))
-    _, jac = _local_jacobian(problem, param, None, 0.0)
-    covariance = covariance_from_jacobian(jac)
-    _, factor = natural_units(rig, material, free, float(problem.length_scale))
-    std = covariance.std * np.abs(factor)
+    dtype = problem.observed.dtype
+    noise_values = None if noise is None else tuple(jnp.asarray(x, dtype) for x in
+                                                    (noise.gain, noise.read_sigma, noise.quantization_step))
+    covariance, factor = jax.device_get(_bound(problem, free, rig, material, noise_values,
+                                               True if noise is None else noise.srgb))
+    covariance = np.asarray(covariance, np.float64)
+    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * np.abs(np.asarray(factor, np.float64))
     names = free.names()
-    return CramerRaoBound(names, std, covariance.matrix, _direction_std(names, std, free))
+    return CramerRaoBound(names, std, covariance, _direction_std(names, std, free))

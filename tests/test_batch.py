@@ -17,8 +17,8 @@ import pytest
 import trimesh
 
 import lightfit as lf
-from lightfit.batch import fit_batch, pad_pixels, padded_size
-from lightfit.fit import FitOptions, prepare
+from lightfit.fitting import FitOptions, fit_batch, prepare
+from lightfit.problem import pixel_bucket
 
 ROOT = Path(__file__).resolve().parents[1]
 MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
@@ -60,17 +60,24 @@ def test_batch_equals_single_fits(problems):
                                    np.asarray(single.rig.lights[0].direction), atol=1e-4)
         np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
         assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
-        error = np.degrees(np.arccos(np.clip(np.asarray(result.rig.lights[0].direction) @ truth, -1, 1)))
+        fitted = np.asarray(result.rig.lights[0].direction, np.float64)
+        error = np.degrees(np.arctan2(np.linalg.norm(np.cross(fitted, truth)), fitted @ truth))
         assert error < 4 * result.direction_std_deg[0]
 
 
 def test_padding_pixels_carry_no_weight(problems):
-    """Padded pixels change neither the residual norm nor the shape of the data that counts."""
+    """Problems are padded to their pixel bucket with rows that carry no weight, count as no data and have
+    zero residuals whatever the parameters."""
     batch, free, _ = problems
     problem = batch[0]
-    padded = pad_pixels(problem, padded_size(problem.num_pixels))
-    assert padded.num_pixels % 1024 == 0 and padded.num_pixels >= problem.num_pixels
-    assert float(padded.weights[problem.num_pixels:].sum()) == 0.0
+    used = problem.num_used
+    assert problem.num_pixels == pixel_bucket(used) > used
+    assert float(problem.weights[used:].sum()) == 0.0 and not bool(problem.valid[used:].any())
+    assert problem.num_data == 3 * used
+    rig = lf.LightRig([lf.DirectionalLight((0.3, 0.2, 0.9), 0.7)], lf.AmbientLight(0.1))
+    param = lf.Parameterization.anchored(rig, MATERIAL, free, problem.length_scale)
+    r = np.asarray(lf.problem.residuals(param.zeros(), (problem, param, None, 3.0))).reshape(-1, 3)
+    assert np.all(r[used:] == 0.0) and np.any(r[:used] != 0.0)
 
 
 def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
@@ -101,8 +108,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np, trimesh, jax
     import lightfit as lf
-    from lightfit.batch import fit_batch
-    from lightfit.fit import prepare
+    from lightfit.fitting import fit_batch, prepare
     assert len(jax.devices()) == 4, jax.devices()
     material = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
     mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))

@@ -16,8 +16,8 @@ import pytest
 import trimesh
 
 import lightfit as lf
-from lightfit.batch import solve_many, stack
-from lightfit.fit import FitOptions, prepare, solve_batch
+from lightfit.engine import solve_many, solve_starts
+from lightfit.fitting import FitOptions, prepare
 from lightfit.params import Parameterization
 from lightfit.result import status_text
 
@@ -30,7 +30,11 @@ def unit(v):
 
 
 def angle_deg(a, b) -> float:
-    return float(np.degrees(np.arccos(np.clip(unit(a) @ unit(b), -1.0, 1.0))))
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(unit(a), unit(b))), unit(a) @ unit(b))))
+
+
+def stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +193,7 @@ def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
     turned = DIRECTION * np.cos(tilt) + np.cross(axis, DIRECTION) * np.sin(tilt)
     start = lf.LightRig([lf.DirectionalLight(turned, 0.9 * 1.25)], lf.AmbientLight(0.05 / 1.25))
     param = Parameterization.anchored(start, matte, free, problem.length_scale)
-    params, theta, cost, status, steps = solve_batch(problem, stack([param]), FitOptions(n_starts=1))
+    params, theta, cost, status, steps = solve_starts(problem, stack([param]), FitOptions(n_starts=1))
     rig, _ = jax.tree_util.tree_map(lambda x: x[0], params).unpack(theta[0])
     assert int(status[0]) == 0, status_text(int(status[0]))
     assert angle_deg(rig.lights[0].direction, DIRECTION) < 0.05

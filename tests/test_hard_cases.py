@@ -42,7 +42,7 @@ import trimesh
 import lightfit as lf
 from data_synth.noise import apply_noise
 from data_synth.rigs import direction_at, unit
-from lightfit.fit import prepare
+from lightfit.fitting import prepare
 from lightfit.result import STATUS_TEXT
 from lightfit.uncertainty import assess
 

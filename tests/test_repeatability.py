@@ -20,7 +20,7 @@ from test_hard_cases import icosphere
 
 import lightfit as lf
 from data_synth.rigs import direction_at, unit
-from lightfit.fit import fit_problem, prepare
+from lightfit.fitting import fit_problem, prepare
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 

@@ -1,0 +1,504 @@
+"""The fit engine: one compiled program per static structure, from a built `Problem` to every number a result needs.
+
+What runs on the device, for each member of a batch (a single fit is a batch of one):
+
+1. **Starts.** Closed-form candidate geometries (`lightfit.init`) crossed with a few shininess values, each
+   scored exactly with closed-form intensities; a user's initial rig, when given, is always the first start.
+   The ``n_starts`` best are kept.
+2. **Search.** The best start is solved (optimistix least squares, Jacobi-scaled, structured Jacobian:
+   `lightfit.problem.residuals_and_jacobian`). Further starts are solved, one at a time, only while the best
+   solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit``. With a noise
+   model the misfit ratio is the reduced chi-square; without one it is the residual variance over a noise
+   variance estimated from differences of neighbouring pixels (raster-order neighbours of the same view), which
+   is ~1 for a model that explains the photo up to noise and grows with any smooth misfit such as a light in
+   the wrong place. An easy capture therefore costs one solve, and a vmapped batch does not wait for the
+   slowest of four starts. (`misfit_ratio` is the one place this decision is made.)
+3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
+   solved again from itself (the same compiled solve).
+4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR + SVD),
+   natural units, each light's lit fraction and the chi-square with each light switched off; the cost after
+   each step of the final solve when ``record_history`` is set (the same solver stepped from the same anchor).
+
+The host (`lightfit.fitting`) only pads, groups and stacks problems, and turns `EngineOutput` into words
+(`lightfit.uncertainty.result_from_output`). Static structure (light kinds, effects, free parameters,
+options, precision, pixel bucket, batch size) is the compile key; everything else is an array, so a new
+capture of the same structure and bucket compiles nothing.
+
+**Gradients through a fit.** `solve_rig` returns the fitted rig as a JAX function of the problem: the search
+is not differentiated (it is piecewise constant), and the solution's derivative comes from the implicit
+function theorem at the optimum, ``d theta = -H^-1 (d grad / d problem) d problem`` with ``H`` the Hessian of
+the cost (so ``jax.grad`` of a fitted intensity with respect to the observations is right; tested against a
+central difference). The final weights are held fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
+from jaxtyping import Array, Bool, Float, Int
+
+from lightfit import init as initial
+from lightfit.numerics import safe_divide
+from lightfit.options import FitOptions
+from lightfit.params import FreeParameters, Parameterization, natural_units
+from lightfit.problem import Problem, model_values, residuals, residuals_and_jacobian, whiten
+from lightfit.result import status_index
+from lightfit.scene import LightRig, Material
+from lightfit.sensor import NoiseModel
+from lightfit.shading import shade_light
+
+# The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
+# optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
+# first steps are Gauss-Newton-like instead of a slow crawl. It does not move the minimizer; the residual-change
+# test then reads atol / 100 in whitened units (the parameter-step test is unchanged).
+_DAMPING_HEADROOM = 100.0
+# Singular values of the column-equilibrated whitened Jacobian below this fraction of the largest span the
+# null space.
+RCOND = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-9}
+# A parameter whose squared loading on the null space exceeds this is reported as not constrained.
+NULL_LOADING = 0.5
+
+
+class NoiseParameters(eqx.Module):
+    """A `NoiseModel` as arrays (so captures with different noise levels share a program); ``srgb`` static."""
+
+    gain: Float[Array, ""]
+    read_sigma: Float[Array, ""]
+    quantization_step: Float[Array, ""]
+    srgb: bool = eqx.field(static=True, default=True)
+
+    @classmethod
+    def of(cls, noise: NoiseModel | None, dtype) -> NoiseParameters:
+        if noise is None:
+            return cls(*(jnp.zeros((), dtype) for _ in range(3)), srgb=True)
+        return cls(jnp.asarray(noise.gain, dtype), jnp.asarray(noise.read_sigma, dtype),
+                   jnp.asarray(noise.quantization_step, dtype), srgb=noise.srgb)
+
+    def weights(self, linear: jnp.ndarray) -> jnp.ndarray:
+        """Inverse standard deviations at noiseless linear values."""
+        variance = NoiseModel.variance_of(linear, self.gain, self.read_sigma, self.quantization_step, self.srgb)
+        return safe_divide(1.0, jnp.sqrt(variance))
+
+
+class EngineInput(eqx.Module):
+    """One member of a batch.
+
+    Attributes:
+        problem: the built problem (padded to its pixel bucket).
+        template: per light, its kind and fixed attributes (point attenuation; area size, samples per side and
+            normal, a zero normal meaning "faces the object"), and the fixed ambient when the ambient is not
+            free; its geometry is the first start when ``use_start``.
+        use_start: ``()`` whether ``template`` is a user's initial guess.
+        noise: the noise calibration (for re-weighting; all zero without a noise model).
+    """
+
+    problem: Problem
+    template: LightRig
+    use_start: Bool[Array, ""]
+    noise: NoiseParameters
+
+
+class EngineOutput(eqx.Module):
+    """Every number a `FitResult` needs, for one member (a leading batch axis when batched).
+
+    Attributes:
+        rig, material: the solution (re-anchored: directions unit, intensities floored at their anchors).
+        values, factor: ``(p,)`` natural value per entry and the factor from local to natural units.
+        covariance: ``(p, p)`` of the local parameters (scaled by the reduced chi-square without a noise model).
+        singular_values: ``(p,)`` of the column-equilibrated whitened Jacobian; unconstrained: ``(p,)`` bool.
+        chi2: of the (robustified) whitened residuals; chi2_plain: without the robust loss; ndata: residuals
+            that count; misfit: the misfit ratio at the solution (see the module docstring).
+        status: optimistix result index of the final solve; steps: solver steps over every solve; starts:
+            how many starts were solved.
+        lit_fraction: ``(K,)`` per light, the fraction of pixels that face it; chi2_off: ``(K,)`` chi-square
+            (no robust loss) with that light switched off.
+        finite: residuals and Jacobian finite at the solution.
+        start_costs: ``(n_starts,)`` closed-form costs of the starts (``inf`` for starts not available).
+        history: ``(max_steps + 1,)`` cost after each step of the final solve (NaN past ``history_length``;
+            all NaN unless recorded).
+        theta, param: the final solve's solution in its scaled coordinates (for `solve_rig`).
+    """
+
+    rig: LightRig
+    material: Material
+    values: Float[Array, " p"]
+    factor: Float[Array, " p"]
+    covariance: Float[Array, "p p"]
+    singular_values: Float[Array, " p"]
+    unconstrained: Bool[Array, " p"]
+    chi2: Float[Array, ""]
+    chi2_plain: Float[Array, ""]
+    ndata: Int[Array, ""]
+    misfit: Float[Array, ""]
+    status: Int[Array, ""]
+    steps: Int[Array, ""]
+    starts: Int[Array, ""]
+    lit_fraction: Float[Array, " K"]
+    chi2_off: Float[Array, " K"]
+    finite: Bool[Array, ""]
+    start_costs: Float[Array, " S"]
+    history: Float[Array, " H"]
+    history_length: Int[Array, ""]
+    theta: Float[Array, " p"]
+    param: Parameterization
+
+
+# --------------------------------------------------------------------------------------------- solving
+
+
+def solver_residuals(options: FitOptions):
+    """The residual function handed to optimistix, ``(theta, (problem, param)) -> (3 P,)``.
+
+    Its JVP is the structured Jacobian (`lightfit.problem.residuals_and_jacobian`) applied as a matrix: one
+    pass yields residuals and Jacobian, and lineax forms ``J^T J`` from the matrix. Only ``theta`` may carry a
+    tangent: the engine never differentiates through the solver loop (see `solve_rig` for gradients of a fit),
+    and a tangent on the problem raises instead of being dropped silently.
+    """
+    scale = 1.0 if options.solver == "bfgs" else _DAMPING_HEADROOM  # BFGS line-searches the cost: keep it O(N)
+
+    @jax.custom_jvp
+    def fn(theta, args):
+        problem, param = args
+        return scale * residuals(theta, (problem, param, options.robust, options.robust_scale))
+
+    def fn_jvp(primals, tangents):
+        theta, (problem, param) = primals
+        theta_dot, args_dot = tangents
+        if not all(isinstance(leaf, SymbolicZero) for leaf in jax.tree_util.tree_leaves(
+                args_dot, is_leaf=lambda x: isinstance(x, SymbolicZero))):
+            raise NotImplementedError("lightfit: the solver's residuals are differentiated in theta only; "
+                                      "differentiate a fit with lightfit.engine.solve_rig")
+        r, jacobian = residuals_and_jacobian(theta, problem, param, options.robust, options.robust_scale)
+        tangent = jnp.zeros_like(r) if isinstance(theta_dot, SymbolicZero) else jacobian @ theta_dot
+        return scale * r, scale * tangent
+
+    fn.defjvp(fn_jvp, symbolic_zeros=True)
+    return fn
+
+
+def jacobi_scaled(problem: Problem, param: Parameterization, options: FitOptions) -> Parameterization:
+    """``param`` with ``theta`` scaled by the whitened Jacobian's column norms at the anchor (floored at
+    1e-6 of the largest, for columns the data do not see)."""
+    _, jacobian = residuals_and_jacobian(param.zeros(), problem, param, options.robust, options.robust_scale)
+    norms = jnp.sqrt(jnp.sum(jacobian * jacobian, axis=0))
+    norms = jnp.where(jnp.isfinite(norms), norms, 1.0)
+    return param.with_column_scale(jnp.maximum(norms, 1e-6 * jnp.max(norms)) + jnp.finfo(norms.dtype).tiny)
+
+
+def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
+    """One nonlinear solve from ``param``'s anchor: the Jacobi-scaled parameterization, ``theta`` in its
+    coordinates, the cost ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status
+    index and the step count."""
+    param = jacobi_scaled(problem, param, options)
+    solver = options.make_solver(problem.observed.dtype)
+    solution = optx.least_squares(solver_residuals(options), solver, param.zeros(), args=(problem, param),
+                                  max_steps=options.max_steps, throw=False)
+    theta = solution.value
+    r = residuals(theta, (problem, param, options.robust, options.robust_scale))
+    cost = 0.5 * jnp.sum(r ** 2)
+    cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+    return param, theta, cost, r, status_index(solution.result), solution.stats["num_steps"]
+
+
+@functools.partial(jax.jit, static_argnames=("options",))
+def solve_starts(problem: Problem, params: Parameterization, options: FitOptions):
+    """Solve one problem from a batch of anchors (leading axis of ``params``): the scaled parameterizations,
+    ``theta``, cost, status index and steps per start. The solve alone (benchmarks, tests)."""
+    param, theta, cost, _, status, steps = jax.vmap(solve_one, in_axes=(None, 0, None))(problem, params, options)
+    return param, theta, cost, status, steps
+
+
+@functools.partial(jax.jit, static_argnames=("options",))
+def solve_many(problems: Problem, params: Parameterization, options: FitOptions):
+    """Independent solves of a stacked batch of problems, each from its own anchor (leading axes): the
+    scaled parameterization, ``theta``, cost, status index and steps per member."""
+    param, theta, cost, _, status, steps = jax.vmap(solve_one, in_axes=(0, 0, None))(problems, params, options)
+    return param, theta, cost, status, steps
+
+
+def misfit_ratio(problem: Problem, r: jnp.ndarray, num_parameters: int) -> jnp.ndarray:
+    """How far the residuals ``(3 P,)`` are from noise: the reduced chi-square with a noise model; without
+    one, the mean squared residual over half the mean squared difference of raster-order neighbours in the
+    same view (a noise-variance estimate that a smooth misfit does not inflate). ~1 for an adequate model."""
+    r = r.reshape(problem.observed.shape)
+    valid = problem.valid
+    ndata = 3 * jnp.sum(valid)
+    squares = jnp.sum(r * r)
+    if problem.noise_known:
+        return squares / jnp.maximum(ndata - num_parameters, 1)
+    pair = valid[1:] & valid[:-1] & (problem.view_index[1:] == problem.view_index[:-1])
+    differences = jnp.sum(jnp.where(pair[:, None], (r[1:] - r[:-1]) ** 2, 0.0))
+    noise_variance = differences / jnp.maximum(2.0 * 3 * jnp.sum(pair), 1)
+    mean_square = squares / jnp.maximum(ndata - num_parameters, 1)
+    return jnp.where(noise_variance > 0, mean_square / jnp.maximum(noise_variance, jnp.finfo(r.dtype).tiny),
+                     jnp.where(mean_square > 0, jnp.inf, 1.0))
+
+
+def _stepped_history(problem: Problem, param: Parameterization, options: FitOptions) -> tuple:
+    """Cost after each step of the solver from ``param``'s anchor (already Jacobi-scaled), stepped with the
+    solver's own ``init``/``step``/``terminate`` as optimistix iterates: ``(max_steps + 1,)`` costs (NaN after
+    the last step) and their count."""
+    solver = options.make_solver(problem.observed.dtype)
+    residual_fn = solver_residuals(options)
+    args = (problem, param)
+
+    def fn(y, a):
+        return residual_fn(y, a), None
+
+    def cost(y):
+        return 0.5 * jnp.sum(residuals(y, (problem, param, options.robust, options.robust_scale)) ** 2)
+
+    y0 = param.zeros()
+    f_struct = jax.ShapeDtypeStruct((problem.num_pixels * 3,), problem.observed.dtype)
+    state = solver.init(fn, y0, args, {}, f_struct, None, frozenset())
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    history = jnp.full(options.max_steps + 1, jnp.nan, problem.observed.dtype).at[0].set(cost(y0))
+    done0, _ = solver.terminate(fn, y0, args, {}, state, frozenset())
+
+    def cond(carry):
+        _, _, count, done, _ = carry
+        return (~done) & (count <= options.max_steps)
+
+    def body(carry):
+        y, dynamic, count, _, history = carry
+        state = eqx.combine(static, dynamic)
+        y, state, _ = solver.step(fn, y, args, {}, state, frozenset())
+        done, _ = solver.terminate(fn, y, args, {}, state, frozenset())
+        history = history.at[count].set(cost(y))
+        return y, eqx.partition(state, eqx.is_array)[0], count + 1, done, history
+
+    _, _, count, _, history = jax.lax.while_loop(cond, body, (y0, dynamic, jnp.array(1), done0, history))
+    return history, count
+
+
+# ------------------------------------------------------------------------------------------ assessment
+
+
+def covariance_from_jacobian(jacobian: jnp.ndarray, scale) -> tuple:
+    """``scale * (J^T J)^+`` from the whitened Jacobian ``(N, p)``: covariance ``(p, p)``, singular values and
+    the not-constrained mask, on the device.
+
+    The rank is decided on the column-equilibrated Jacobian ``J D^-1`` (``D`` its column norms), so that what
+    counts as "not constrained" is a linear dependence between parameters, not a parameter measured in small
+    units: an intensity anchored at its floor (a log-parameter near zero) has a column ~1e-8 of the others and
+    fell below ``rcond`` in raw units, reported "not constrained" with an error bar of ~0, although the data
+    pin it to ``0 +- sigma``. Columns that are exactly zero (a light that reaches no pixel) stay in the null
+    space. A QR first reduces ``J D^-1`` to its ``(p, p)`` triangle (the same singular values), whose SVD is
+    then cheap on any device.
+    """
+    dtype = jacobian.dtype
+    p = jacobian.shape[1]
+    finite = jnp.all(jnp.isfinite(jacobian))
+    jacobian = jnp.where(finite, jacobian, 0.0)
+    norms = jnp.sqrt(jnp.sum(jacobian ** 2, axis=0))
+    seen = norms > 1e-30
+    column = jnp.where(seen, norms, 1.0)
+    triangle = jnp.linalg.qr(jacobian / column, mode="r")
+    _, s, vt = jnp.linalg.svd(triangle)
+    rcond = RCOND.get(np.dtype(dtype), 1e-9)
+    keep = s > rcond * jnp.where(s[0] > 0, s[0], 1.0)
+    inverse = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0) ** 2, 0.0)
+    matrix = scale * ((vt.T * inverse) @ vt) / jnp.outer(column, column)
+    loading = jnp.sum(jnp.where(keep[:, None], 0.0, vt) ** 2, axis=0)
+    unconstrained = (loading > NULL_LOADING) | ~seen | ~finite
+    matrix = jnp.where(finite, matrix, jnp.zeros((p, p), dtype))
+    return matrix, jnp.where(finite, s, 0.0), unconstrained
+
+
+def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, options: FitOptions):
+    """Numbers at a solution (re-anchored there): see `EngineOutput`."""
+    param = Parameterization.anchored(rig, material, free, problem.length_scale)
+    rig, material = param.unpack(param.zeros())  # the anchored (floored, normalized) solution itself
+    r, jacobian = residuals_and_jacobian(param.zeros(), problem, param, options.robust, options.robust_scale)
+    ndata = 3 * jnp.sum(problem.valid)
+    nfree = jnp.maximum(ndata - free.size, 1)
+    chi2 = jnp.sum(r ** 2)
+    finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(jacobian))
+    scale = 1.0 if problem.noise_known else chi2 / nfree
+    covariance, singular_values, unconstrained = covariance_from_jacobian(jacobian, scale)
+    values, factor = natural_units(rig, material, free, problem.length_scale)
+    # Each light alone, to switch it off: the image is linear in the lights.
+    images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects)
+              for light in rig.lights]
+    model = model_values(problem, rig, material)
+    plain = jnp.sum(whiten(problem, model, None, 0.0) ** 2)
+    chi2_off = jnp.stack([jnp.sum(whiten(problem, model - image, None, 0.0) ** 2) for image in images]) \
+        if images else jnp.zeros(0, chi2.dtype)
+    lit = jnp.stack([initial.lit_fraction(problem, light) for light in rig.lights]) if rig.lights \
+        else jnp.zeros(0, chi2.dtype)
+    return dict(rig=rig, material=material, values=values, factor=factor, covariance=covariance,
+                singular_values=singular_values, unconstrained=unconstrained, chi2=chi2, chi2_plain=plain,
+                ndata=ndata.astype(jnp.int32), misfit=misfit_ratio(problem, r, free.size),
+                lit_fraction=lit, chi2_off=chi2_off, finite=finite)
+
+
+# ---------------------------------------------------------------------------------------------- program
+
+
+def _tree_select(predicate, on_true, on_false):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(predicate, a, b), on_true, on_false)
+
+
+def _take(tree, index):
+    return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def _shininess_materials(problem: Problem, free: FreeParameters) -> tuple[Material, jnp.ndarray]:
+    """The known material and, when ``n`` is free and traced, copies at the shininess ladder: stacked
+    materials ``(M,)`` and whether each is a distinct start (``(M,)`` bool: a rung within 25% of the known
+    ``n`` is left out)."""
+    material = problem.material
+    if not (free.shininess and problem.effects.specular):
+        return jax.tree_util.tree_map(lambda x: x[None], material), jnp.ones(1, bool)
+    n0 = material.shininess
+    ladder = jnp.asarray(initial.SHININESS_LADDER, n0.dtype)
+    shininess = jnp.concatenate([n0[None], ladder])
+    distinct = jnp.concatenate([jnp.ones(1, bool), jnp.abs(n0 - ladder) > 0.25 * ladder])
+    stacked = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(shininess),) + x.shape), material)
+    return eqx.tree_at(lambda m: m.shininess, stacked, shininess), distinct
+
+
+def _starts(member: EngineInput, free: FreeParameters, options: FitOptions):
+    """The ``n_starts`` best (rig, material) starts, stacked, and their closed-form costs (module docstring,
+    step 1)."""
+    problem, template = member.problem, member.template
+    materials, distinct = _shininess_materials(problem, free)
+    candidates = initial.candidate_rigs(problem, template, options.n_candidates, options.seed)
+    rigs = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template, candidates)
+    solved, costs = initial.score_candidates(problem, rigs, materials, free.ambient)  # (C + 1, M)
+    costs = jnp.where(distinct[None, :], costs, jnp.inf)
+    # Slot 0 is the user's guess: always solved first when given (with its own material), never otherwise.
+    first = jnp.where(member.use_start, -jnp.inf, jnp.inf)
+    costs = costs.at[0].set(jnp.where(jnp.arange(costs.shape[1]) == 0, first, jnp.where(member.use_start,
+                                                                                           costs[0], jnp.inf)))
+    count = min(options.n_starts, costs.size)
+    order = jax.lax.top_k(-costs.reshape(-1), count)[1]
+    which, rung = order // costs.shape[1], order % costs.shape[1]
+    rigs = jax.tree_util.tree_map(lambda x: x[which, rung], solved)
+    starts_material = _take(materials, rung)
+    start_costs = jnp.where(member.use_start & (jnp.arange(count) == 0), jnp.nan, costs.reshape(-1)[order])
+    return rigs, starts_material, start_costs
+
+
+def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
+    """The whole fit of one member (module docstring); jit- and vmap-able."""
+    return _fit_core(member, free, options)[0]
+
+
+def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) -> tuple[EngineOutput, Array]:
+    """`fit_member` and the weights its final solve used."""
+    problem = member.problem
+    rigs, materials, start_costs = _starts(member, free, options)
+    count = start_costs.shape[0]
+    reweight = options.reweight & (member.noise.gain > 0)
+
+    def anchor(rig, material):
+        return Parameterization.anchored(rig, material, free, problem.length_scale)
+
+    first_param = anchor(_take(rigs, 0), _take(materials, 0))  # a placeholder until the first solve
+    dtype = problem.observed.dtype
+    # carry: next start, phase (0 search, 1 re-weighting, 2 done), weights, best (param, theta, cost, misfit,
+    # status), steps so far, starts solved
+    carry = (jnp.array(0), jnp.array(0), problem.weights, first_param, first_param.zeros(),
+             jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0))
+
+    def cond(carry):
+        return carry[1] < 2
+
+    def body(carry):
+        next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status, steps, \
+            solved = carry
+        searching = phase == 0
+        best_rig, best_material = best_param.unpack(best_theta)
+        start = anchor(_take(rigs, next_start), _take(materials, next_start))
+        param = _tree_select(searching, start, anchor(best_rig, best_material))
+        current = problem.with_weights(weights)
+        param, theta, cost, r, status, taken = solve_one(current, param, options)
+        misfit = misfit_ratio(current, r, free.size)
+        better = jnp.where(searching, cost < best_cost, jnp.isfinite(cost))
+        best_param, best_theta = _tree_select(better, (param, theta), (best_param, best_theta))
+        best_cost, best_misfit, best_status = (jnp.where(better, new, old) for new, old in
+                                               ((cost, best_cost), (misfit, best_misfit), (status, best_status)))
+        next_start = next_start + searching
+        more = searching & (best_misfit > options.search_misfit) & (next_start < count) \
+            & jnp.isfinite(start_costs[jnp.minimum(next_start, count - 1)])
+        go_reweight = searching & ~more & reweight
+        phase = jnp.where(more, 0, jnp.where(go_reweight, 1, 2))
+        if options.reweight:
+            rig, material = best_param.unpack(best_theta)
+            reweighted = member.noise.weights(model_values(problem, rig, material)) * problem.valid[:, None]
+            weights = jnp.where(go_reweight, reweighted, weights)
+        return (next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status,
+                steps + taken, solved + searching)
+
+    _, _, weights, param, theta, _, _, status, steps, solved = jax.lax.while_loop(cond, body, carry)
+    final = problem.with_weights(weights)
+    rig, material = param.unpack(theta)
+    numbers = assess_solution(final, free, rig, material, options)
+    if options.record_history:
+        history, length = _stepped_history(final, param, options)
+    else:
+        history, length = jnp.full(1, jnp.nan, dtype), jnp.array(0)
+    return EngineOutput(**numbers, status=status, steps=steps, starts=solved, start_costs=start_costs,
+                        history=history, history_length=length, theta=theta, param=param), weights
+
+
+@functools.partial(jax.jit, static_argnames=("free", "options"))
+def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
+    """The compiled program: fit every member of a stacked batch (leading axis; vmapped, so a batch axis
+    placed on several devices is split across them) and return the stacked `EngineOutput`."""
+    return jax.vmap(lambda member: fit_member(member, free, options))(members)
+
+
+# ------------------------------------------------------------------------------------ gradients of a fit
+
+
+def _cost_gradient(theta, problem: Problem, param: Parameterization, options: FitOptions):
+    def cost(t):
+        return 0.5 * jnp.sum(residuals(t, (problem, param, options.robust, options.robust_scale)) ** 2)
+
+    return jax.grad(cost)(theta)
+
+
+def _implicit_optimum(theta, problem: Problem, param: Parameterization, options: FitOptions):
+    """``theta`` (an optimum of the cost for ``problem``) as a function of ``problem`` whose derivative is
+    the implicit function theorem's."""
+    theta = jax.lax.stop_gradient(theta)
+    param = jax.lax.stop_gradient(param)
+
+    @jax.custom_jvp
+    def optimum(problem):
+        return theta
+
+    @optimum.defjvp
+    def optimum_jvp(primals, tangents):
+        (problem,), (problem_dot,) = primals, tangents
+        gradient_dot = jax.jvp(lambda pr: _cost_gradient(theta, pr, param, options), (problem,), (problem_dot,))[1]
+        hessian = jax.jacfwd(lambda t: _cost_gradient(t, problem, param, options))(theta)
+        return theta, -jnp.linalg.pinv(hessian, rtol=1e-10) @ gradient_dot
+
+    return optimum(problem)
+
+
+def solve_rig(problem: Problem, free: FreeParameters, *, options: FitOptions = FitOptions(),
+              template: LightRig, use_start: bool = False, noise: NoiseModel | None = None
+              ) -> tuple[LightRig, Material]:
+    """The fitted rig and material as JAX functions of ``problem`` (differentiable: module docstring).
+
+    Args:
+        template: per light its kind and fixed attributes (see `EngineInput`), its geometry the first start
+            when ``use_start``; `lightfit.fitting.template_rig` builds one.
+    """
+    member = EngineInput(jax.lax.stop_gradient(problem), template, jnp.asarray(use_start),
+                         NoiseParameters.of(noise, problem.observed.dtype))
+    out, weights = _fit_core(member, free, dataclasses.replace(options, record_history=False))
+    final = problem.with_weights(jax.lax.stop_gradient(weights))
+    theta = _implicit_optimum(out.theta, final, out.param, options)
+    return out.param.unpack(theta)

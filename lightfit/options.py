@@ -1,0 +1,104 @@
+"""`FitOptions`: how a fit is solved (static data: every field is part of the compiled program's key).
+
+Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
+(``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is a
+small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of squares.
+On this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes non-finite,
+results for identical inputs, so the default is deliberate and repeatability is tested.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Literal
+
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+
+from lightfit.scene import InvalidSceneError
+
+SolverName = Literal["lm", "gn", "dogleg", "bfgs"]
+SOLVERS = ("lm", "gn", "dogleg", "bfgs")
+ROBUST_LOSSES = ("huber", "cauchy")
+LINEAR_SOLVERS: dict[str, Callable[[], lx.AbstractLinearSolver]] = {
+    "cholesky": lambda: lx.Normal(lx.Cholesky()),
+    "svd": lx.SVD,
+    "qr": lx.QR,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """How to solve (all static).
+
+    Attributes:
+        solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
+        linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg.
+        rtol, atol: optimistix's Cauchy termination tolerances, applied with an RMS norm to the step in
+            Jacobi-scaled parameters (one unit is about one standard error) and to the change of the whitened
+            residuals; ``None`` picks 1e-5/1e-3 in float32 and 1e-8/1e-6 in float64. Steps of 1e-3 standard
+            errors are statistically nothing, while tighter settings in float32 never trigger (rounding noise
+            in a converged step is ~1e-4) and the solver would run to ``max_steps``.
+        max_steps: solver step cap (per solve).
+        n_starts: at most this many of the best-scored closed-form candidates are solved. The best is solved
+            first; the next ones only while the fit so far is not adequate (`lightfit.engine`: its misfit
+            ratio is above ``search_misfit``), so an easy capture costs one solve.
+        n_candidates: closed-form candidate geometries scored (each crossed with a few shininess values).
+        search_misfit: the misfit ratio (reduced chi-square with a noise model; without one, the residual
+            variance over the noise variance estimated from neighbouring pixels) above which further starts
+            are solved.
+        robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on whitened residuals, for outliers such as
+            unmodelled shadows; ``robust_scale`` is its transition in units of the noise standard deviation.
+        reweight: with a known shot-noise term, recompute the weights at the fitted model and solve again
+            (removes the bias of weights taken from noisy observations).
+        pixel_fraction: use a random fraction of the usable pixels.
+        seed: for candidates and pixel subsampling.
+        record_history: also record the cost after each step of the final solve (for convergence plots).
+    """
+
+    solver: SolverName = "lm"
+    linear_solver: str = "cholesky"
+    rtol: float | None = None
+    atol: float | None = None
+    max_steps: int = 100
+    n_starts: int = 4
+    n_candidates: int = 48
+    search_misfit: float = 1.5
+    robust: str | None = None
+    robust_scale: float = 3.0
+    reweight: bool = True
+    pixel_fraction: float = 1.0
+    seed: int = 0
+    record_history: bool = False
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise InvalidSceneError(f"fit: solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise InvalidSceneError(f"fit: linear_solver must be one of {tuple(LINEAR_SOLVERS)}, "
+                                    f"got {self.linear_solver!r}")
+        if self.robust is not None and self.robust not in ROBUST_LOSSES:
+            raise InvalidSceneError(f"fit: robust must be None or one of {ROBUST_LOSSES}, got {self.robust!r}")
+        if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
+            raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
+        if not self.search_misfit > 0:
+            raise InvalidSceneError(f"fit: search_misfit must be > 0, got {self.search_misfit}")
+
+    def tolerances(self, dtype) -> tuple[float, float]:
+        double = jnp.dtype(dtype) == jnp.float64
+        rtol = self.rtol if self.rtol is not None else (1e-8 if double else 1e-5)
+        atol = self.atol if self.atol is not None else (1e-6 if double else 1e-3)
+        return rtol, atol
+
+    def make_solver(self, dtype):
+        rtol, atol = self.tolerances(dtype)
+        norm = optx.rms_norm
+        if self.solver == "bfgs":
+            return optx.BFGS(rtol=rtol, atol=atol, norm=norm)
+        linear = LINEAR_SOLVERS[self.linear_solver]()
+        if self.solver == "lm":
+            return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
+        if self.solver == "gn":
+            return optx.GaussNewton(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
+        return optx.Dogleg(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
