@@ -7,6 +7,7 @@ The public surface is re-exported here; modules are free to change behind it.
 from lightfit.batch import BatchStats, fit_batch, fit_captures
 from lightfit.effects import Effects, traced_primitives, traced_terms
 from lightfit.fit import FitOptions, fit, fit_observations, fit_problem
+from lightfit.geometry import angle_between_deg
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
 from lightfit.params import FreeParameters, Parameterization
 from lightfit.problem import Observation, Problem, build_problem
@@ -42,4 +43,5 @@ __all__ = [
     "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "rasterize", "render", "render_gbuffer",
     "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",
+    "angle_between_deg",
 ]
