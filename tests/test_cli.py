@@ -516,9 +516,7 @@ def test_readme_first_command_recovers_the_truth(readme_command):
     assert result["success"] and len(result["history"]) >= 2
     fitted = result["rig"]["lights"][0]
     true = truth.rig.lights[0]
-    direction = np.array(fitted["direction"]) / np.linalg.norm(fitted["direction"])
-    expected = np.asarray(true.direction, np.float64) / np.linalg.norm(np.asarray(true.direction, np.float64))
-    assert np.degrees(np.arccos(np.clip(direction @ expected, -1, 1))) < 1.0
+    assert lightfit.angle_between_deg(fitted["direction"], true.direction) < 1.0
     np.testing.assert_allclose(fitted["intensity"], np.asarray(true.intensity, np.float64), rtol=0.03)
     assert "vs truth: direction error" in (folder / "report.txt").read_text()
 
@@ -539,5 +537,11 @@ def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsy
         assert data["success"] is True
         for key, entry in data["parameters"].items():
             expected = reference["parameters"][key]
+            if expected["value"] is None:  # a direction's tilts: compared as the angle between the directions
+                continue
             assert abs(entry["value"] - expected["value"]) <= 0.1 * expected["std"] + 1e-6, key
+        for light, expected in zip(data["lights"], reference["lights"], strict=True):
+            if "direction" in light:
+                angle = lightfit.angle_between_deg(light["direction"], expected["direction"])
+                assert angle <= 0.1 * expected["direction_std_deg"] + 1e-4, angle
     assert cli.main(["fit", str(first), "--batch", "--per-image", "--out", str(tmp_path / "x")]) == 2
