@@ -49,6 +49,7 @@ import lightfit  # noqa: E402
 from lightfit import init as _initial  # noqa: E402
 from lightfit.effects import Effects  # noqa: E402
 from lightfit.fit import free_parameters  # noqa: E402
+from lightfit.geometry import angle_between_deg  # noqa: E402
 from lightfit.scene import (  # noqa: E402
     AmbientLight,
     AreaLight,
@@ -810,10 +811,6 @@ def _toward(light, center: np.ndarray) -> np.ndarray:
     return _unit(p - center)
 
 
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b))))
-
-
 def accuracy(rig: LightRig, material: Material, truth: LightRig, true_material: Material, center: np.ndarray,
              crb=None) -> dict[str, float]:
     """Errors of a fitted rig against the truth.
@@ -828,7 +825,7 @@ def accuracy(rig: LightRig, material: Material, truth: LightRig, true_material: 
     out: dict[str, float] = {}
     angles, intensity, position = [], [], []
     for fitted, true in zip(rig.lights, truth.lights):
-        angles.append(_angle_deg(_toward(fitted, center), _toward(true, center)))
+        angles.append(float(angle_between_deg(_toward(fitted, center), _toward(true, center))))
         ti = np.asarray(true.intensity, np.float64)
         intensity.append(
             float(np.linalg.norm(np.asarray(fitted.intensity, np.float64) - ti) / np.linalg.norm(ti))
@@ -862,7 +859,7 @@ def _crb_ratios(rig, material, truth, true_material, center, crb) -> dict[str, f
         if isinstance(true, DirectionalLight):
             bound = crb.direction_std_deg[i]
             if bound:
-                value = _angle_deg(_toward(fitted, center), _toward(true, center)) / bound
+                value = float(angle_between_deg(_toward(fitted, center), _toward(true, center))) / bound
                 z.append(value)
                 dir_z.append(value)
         else:

@@ -149,6 +149,9 @@ def fit_report(result: FitResult, *, truth: LightRig | None = None, truth_materi
         if truth is not None:
             true_light = truth.lights[index] if index < len(truth.lights) else None
             lines.extend(f"        vs truth: {text}" for text in _light_vs_truth(light, true_light))
+    if truth is not None and len(truth.lights) != len(result.rig.lights):
+        counts = f"the truth has {len(truth.lights)} lights, the fit {len(result.rig.lights)}"
+        lines.append(f"    vs truth: {counts}")
     if "ambient.intensity.r" in result.names:
         lines.append("    ambient: " + ", ".join(_entry(result, f"ambient.intensity.{c}") for c in "rgb"))
     else:

@@ -16,9 +16,7 @@ SMALL = 40  # pixels: every scene test renders at this size
 
 
 def _angle_degrees(a, b) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    cosine = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
-    return math.degrees(math.acos(np.clip(cosine, -1.0, 1.0)))
+    return float(lf.angle_between_deg(a, b))
 
 
 def _light_direction(light) -> np.ndarray:

@@ -63,9 +63,9 @@ def test_sphere_matches_ray_sphere_intersection(case, icosphere, assert_close):
     )
     normal = np.asarray(gbuffer.surface.normal)
     assert_close(np.linalg.norm(normal, axis=-1), 1.0, rtol=0, atol=1e-6, where=mask, what="|normal|")
-    cosine = np.clip(np.sum(normal * exact["normal"], axis=-1), -1, 1)
     assert_close(
-        np.degrees(np.arccos(cosine)), 0.0, rtol=0, atol=normal_deg, where=inside, what="normal angle"
+        lf.angle_between_deg(normal, exact["normal"]), 0.0, rtol=0, atol=normal_deg, where=inside,
+        what="normal angle",
     )
     view = ref._unit(np.asarray(camera.center) - exact["position"])
     assert_close(gbuffer.surface.view_dir, view, rtol=0, atol=1e-5, where=inside, what="view_dir")
@@ -350,9 +350,7 @@ def test_flat_and_smooth_normals(icosphere, assert_close):
     exact = ref.ray_sphere(camera, (0, 0, 0), 1.0)
     inside = interior(exact["mask"], 2) & mask
     angle = {
-        name: np.degrees(
-            np.arccos(np.clip(np.sum(np.asarray(g.surface.normal) * exact["normal"], -1), -1, 1))
-        )[inside]
+        name: lf.angle_between_deg(g.surface.normal, exact["normal"])[inside]
         for name, g in (("flat", flat), ("smooth", smooth))
     }
     assert angle["smooth"].mean() < 0.3 * angle["flat"].mean()

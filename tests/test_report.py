@@ -157,6 +157,10 @@ def test_truth_errors_in_percent_for_lights_ambient_and_shininess():
     assert "vs truth: position error 0 (world units)" in truth_lines
     assert "vs truth: center error 0 (world units)" in truth_lines
     assert "vs truth: shininess error -2% (n = 31.36, true 32)" in truth_lines
+    fewer = lf.LightRig(_rig(TRUE_DIRECTION).lights[:1], _rig(TRUE_DIRECTION).ambient)
+    text = fit_report(result, truth=fewer)
+    assert "vs truth: the truth has no light here: not compared" in text
+    assert "vs truth: the truth has 1 lights, the fit 3" in text
     # Without truth_material (the old call), no shininess comparison, and nothing breaks.
     assert "shininess error" not in fit_report(result, truth=_rig(TRUE_DIRECTION))
 
