@@ -7,6 +7,7 @@ The public surface is re-exported here; modules are free to change behind it.
 from lightfit.effects import Effects, traced_primitives, traced_terms
 from lightfit.engine import solve_rig
 from lightfit.fitting import BatchStats, fit, fit_batch, fit_captures, fit_observations, fit_problem, prepare
+from lightfit.geometry import angle_between_deg
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters, Parameterization
@@ -44,4 +45,5 @@ __all__ = [
     "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light", "shade_surface",
     "solve_rig", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",
+    "angle_between_deg",
 ]
