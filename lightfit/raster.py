@@ -136,58 +136,141 @@ def _clipped_screen_bounds(tri_cam: np.ndarray, K: np.ndarray, near: float):
     return np.stack([umin, umax, vmin, vmax], axis=1), valid.any(axis=1)
 
 
+def _rows_matmul(a: np.ndarray, b: np.ndarray, rows: int = 8192) -> np.ndarray:
+    """``a @ b`` for a tall ``a`` ``(N, 3)``, in blocks of ``rows``: each block is below OpenBLAS's threading
+    threshold, so a loaded machine does not stall on its threads (one tall product took 0.3 s instead of
+    0.01 s at load 9 on 2 cores); the result is the same, bit for bit."""
+    out = np.empty((a.shape[0], b.shape[1]))
+    for start in range(0, a.shape[0], rows):
+        np.matmul(a[start:start + rows], b, out=out[start:start + rows])
+    return out
+
+
+def _cross(a, b):
+    """``a x b`` for vectors given as three coordinate arrays: the operations (and bits) of ``np.cross``."""
+    ax, ay, az = a
+    bx, by, bz = b
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+# A screen bound closer than this (pixels) to an integer is recomputed by `_clipped_screen_bounds`, so
+# that the pixel range of every box does not depend on the rounding of the fast per-vertex projection
+# (which differs from it by ~1e-13 px).
+_BOUND_EXACT_BAND = 1e-7
+
+
+def _screen_bounds(xyz, corners, K: np.ndarray, near: float):
+    """`_clipped_screen_bounds` of every face, from per-vertex projections: ``(umin, umax, vmin, vmax)``
+    (each ``(F,)``) and the any-in-front mask. ``xyz``: camera-space vertex coordinates ``(x, y, z)``,
+    each ``(V,)``; ``corners``: the faces' vertex indices ``(i0, i1, i2)``, each ``(F,)``.
+
+    Faces with every vertex in front of the near plane (almost all) take the min / max of their vertices'
+    projections; faces crossing the plane, and boxes with a side within `_BOUND_EXACT_BAND` of a pixel center,
+    are recomputed by `_clipped_screen_bounds` itself, so the pixel ranges are exactly the ones it gives.
+    """
+    x, y, z = xyz
+    front = z >= near
+    depth = np.where(front, z, 1.0)
+    u = (K[0, 0] * x + K[0, 1] * y + K[0, 2] * z) / depth
+    v = (K[1, 0] * x + K[1, 1] * y + K[1, 2] * z) / depth
+    i0, i1, i2 = corners
+    f0, f1, f2 = front[i0], front[i1], front[i2]
+    all_front = f0 & f1 & f2
+    any_front = f0 | f1 | f2
+    u0, u1, u2 = u[i0], u[i1], u[i2]
+    v0, v1, v2 = v[i0], v[i1], v[i2]
+    bounds = [np.minimum(np.minimum(u0, u1), u2), np.maximum(np.maximum(u0, u1), u2),
+              np.minimum(np.minimum(v0, v1), v2), np.maximum(np.maximum(v0, v1), v2)]
+    redo = any_front & ~all_front
+    for b in bounds:
+        redo |= np.abs(b - np.rint(b)) <= _BOUND_EXACT_BAND
+    redo = np.flatnonzero(redo & any_front)
+    if redo.size:
+        tri = np.stack([np.stack([c[i[redo]] for c in xyz], axis=1) for i in corners], axis=1)  # (R, 3, 3)
+        exact, _ = _clipped_screen_bounds(tri, K, near)
+        for k, b in enumerate(bounds):
+            b[redo] = exact[:, k]
+    for b, outside in zip(bounds, (np.inf, -np.inf, np.inf, -np.inf), strict=True):
+        b[~any_front] = outside
+    return bounds, any_front
+
+
 def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool, tile_size: int,
-                   triangles_per_item: int):
+                   triangles_per_item: int, table_dtype=np.float64):
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
-    triangle table ``(F, 10)``: the three edge-plane normals ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``."""
+    triangle table ``(F + 1, 10)`` in ``table_dtype`` (rows of binned faces: the three edge-plane normals
+    ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``, computed in float64; other rows and the last
+    are 0)."""
     K = np.asarray(camera.K, dtype=np.float64)
     R = np.asarray(camera.R, dtype=np.float64)
     t = np.asarray(camera.t, dtype=np.float64)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) @ R.T + t
+    vertices = _rows_matmul(np.asarray(mesh.vertices, dtype=np.float64), R.T) + t
+    xyz = tuple(np.ascontiguousarray(vertices[:, k]) for k in range(3))
     faces = np.asarray(mesh.faces)
-    tri = vertices[faces]  # (F, 3, 3)
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    n12, n20, n01 = np.cross(v1, v2), np.cross(v2, v0), np.cross(v0, v1)
-    det = np.einsum("fi,fi->f", v0, n12)
-    table = np.concatenate([n12, n20, n01, det[:, None]], axis=1)
+    corners = tuple(np.ascontiguousarray(faces[:, k]) for k in range(3))
+    n_faces = faces.shape[0]
+    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
+    empty = np.zeros(0, np.int64), np.zeros((0, triangles_per_item), np.int64), table
 
-    bounds, any_in_front = _clipped_screen_bounds(tri, K, near)
+    (umin, umax, vmin, vmax), any_in_front = _screen_bounds(xyz, corners, K, near)
     width, height = camera.width, camera.height
-    col0 = np.clip(np.ceil(bounds[:, 0]), 0, width)
-    col1 = np.clip(np.floor(bounds[:, 1]), -1, width - 1)
-    row0 = np.clip(np.ceil(bounds[:, 2]), 0, height)
-    row1 = np.clip(np.floor(bounds[:, 3]), -1, height - 1)
-    keep = any_in_front & (col0 <= col1) & (row0 <= row1) & (det != 0)
+    col0 = np.clip(np.ceil(umin), 0, width)
+    col1 = np.clip(np.floor(umax), -1, width - 1)
+    row0 = np.clip(np.ceil(vmin), 0, height)
+    row1 = np.clip(np.floor(vmax), -1, height - 1)
+    ids = np.flatnonzero(any_in_front & (col0 <= col1) & (row0 <= row1))
+    if ids.size == 0:
+        return empty
+
+    # The coverage table, only for faces whose box holds a pixel center.
+    p0, p1, p2 = (tuple(c[i[ids]] for c in xyz) for i in corners)
+    n12 = _cross(p1, p2)
+    det = np.einsum("fi,fi->f", np.stack(p0, axis=1), np.stack(n12, axis=1))  # the old rounding, bit for bit
+    keep = det != 0
     if cull_backfaces:
         keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
-    ids = np.flatnonzero(keep)
+    ids = ids[keep]
+    if ids.size == 0:
+        return empty
+    rows = np.empty((ids.size, 10), dtype=table_dtype)
+    for k, column in enumerate((*n12, *_cross(p2, p0), *_cross(p0, p1), det)):
+        rows[:, k] = column[keep]
+    table[ids] = rows
+
+    # (triangle, tile) pairs, grouped by tile with a counting sort; ids ascend within every tile.
     tiles_x = -(-width // tile_size)
+    n_tiles = tiles_x * -(-height // tile_size)
     tx0, tx1 = (col0[ids] // tile_size).astype(np.int64), (col1[ids] // tile_size).astype(np.int64)
     ty0, ty1 = (row0[ids] // tile_size).astype(np.int64), (row1[ids] // tile_size).astype(np.int64)
     nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
     counts = nx * ny
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, np.int64), np.zeros((0, triangles_per_item), np.int64), table
-
-    # Expand every triangle into the tiles its box touches.
-    starts = np.repeat(np.cumsum(counts) - counts, counts)
-    offset = np.arange(total) - starts
-    rep_nx = np.repeat(nx, counts)
-    tile = (np.repeat(ty0, counts) + offset // rep_nx) * tiles_x + np.repeat(tx0, counts) + offset % rep_nx
-    tri_of_pair = np.repeat(ids, counts)
-    order = np.argsort(tile, kind="stable")
+    tile = ty0 * tiles_x + tx0
+    tri_of_pair = ids
+    multi = np.flatnonzero(counts > 1)
+    if multi.size:  # boxes over several tiles (few for dense meshes): expand those alone
+        m_counts = counts[multi]
+        offset = np.arange(int(m_counts.sum())) - np.repeat(np.cumsum(m_counts) - m_counts, m_counts)
+        m_nx = np.repeat(nx[multi], m_counts)
+        m_tile = np.repeat(tile[multi], m_counts) + (offset // m_nx) * tiles_x + offset % m_nx
+        single = counts == 1
+        tile = np.concatenate([tile[single], m_tile])
+        tri_of_pair = np.concatenate([ids[single], np.repeat(ids[multi], m_counts)])
+        order = np.lexsort((tri_of_pair, tile))
+    else:
+        order = np.argsort(tile, kind="stable")
     tile, tri_of_pair = tile[order], tri_of_pair[order]
+    total = tile.size
 
     # Cut each tile's list into items of `triangles_per_item`.
-    unique_tiles, first, per_tile = np.unique(tile, return_index=True, return_counts=True)
-    rank = np.arange(total) - np.repeat(first, per_tile)
+    per_tile = np.bincount(tile, minlength=n_tiles)
+    first = np.cumsum(per_tile) - per_tile
+    rank = np.arange(total) - first[tile]
     items_per_tile = -(-per_tile // triangles_per_item)
     item_base = np.cumsum(items_per_tile) - items_per_tile
-    item = np.repeat(item_base, per_tile) + rank // triangles_per_item
+    item = item_base[tile] + rank // triangles_per_item
     item_tris = np.full((int(items_per_tile.sum()), triangles_per_item), -1, dtype=np.int64)
     item_tris[item, rank % triangles_per_item] = tri_of_pair
-    item_tile = np.repeat(unique_tiles, items_per_tile)
+    item_tile = np.repeat(np.arange(n_tiles), items_per_tile)
     return item_tile, item_tris, table
 
 
@@ -337,23 +420,23 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
     Returns:
         A `GBuffer` of shape ``(H, W)``; an object outside the view gives an all-background buffer.
     """
-    item_tile, item_tris, table = _bin_triangles(mesh, camera, near, cull_backfaces, tile_size,
-                                                 triangles_per_item)
     dtype = mesh.vertices.dtype
-    n_faces = table.shape[0]
+    item_tile, item_tris, table = _bin_triangles(mesh, camera, near, cull_backfaces, tile_size,
+                                                 triangles_per_item, table_dtype=np.dtype(dtype))
+    n_faces = table.shape[0] - 1
     if len(item_tile) == 0:
         visible = jnp.full(camera.width * camera.height, -1, jnp.int32)
     else:
         # Pad the item count to a power-of-two number of batches so that similar views reuse one compilation.
         n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
         padded = n_batches * items_per_batch
-        item_tile = np.concatenate([item_tile, np.zeros(padded - len(item_tile), np.int64)])
-        item_tris = np.concatenate([item_tris, np.full((padded - len(item_tris), item_tris.shape[1]), -1)])
-        item_tris = np.where(item_tris < 0, n_faces, item_tris)  # -1 -> the all-zero pad row
-        table = np.concatenate([table, np.zeros((1, table.shape[1]))])
+        tiles = np.zeros(padded, np.int32)
+        tiles[:len(item_tile)] = item_tile
+        tris = np.full((padded, item_tris.shape[1]), n_faces, np.int32)  # n_faces: the all-zero pad row
+        tris[:len(item_tris)] = np.where(item_tris < 0, n_faces, item_tris)
         visible = _zbuffer(
-            jnp.asarray(item_tile.reshape(n_batches, items_per_batch), jnp.int32),
-            jnp.asarray(item_tris.reshape(n_batches, items_per_batch, -1), jnp.int32),
-            jnp.asarray(table, dtype), jnp.linalg.inv(camera.K).astype(dtype),
+            jnp.asarray(tiles.reshape(n_batches, items_per_batch)),
+            jnp.asarray(tris.reshape(n_batches, items_per_batch, -1)),
+            jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
             width=camera.width, height=camera.height, tile_size=tile_size, near=float(near))
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
