@@ -195,6 +195,40 @@ def _screen_bounds(xyz, corners, K: np.ndarray, near: float):
     return bounds, any_front
 
 
+# Margin of the "surely outside" test, relative to the scale of each edge function (see
+# `_may_cover_a_center`): ~100x the float32 round-off of the z-buffer's own test, ~0.01 px at f ~ 500 px.
+_OUTSIDE_MARGIN = 1e-5
+
+
+def _may_cover_a_center(planes, col0, col1, row0, row1, K: np.ndarray) -> np.ndarray:
+    """False for faces whose box spans at most 2 x 2 pixel centers and which surely cover none of them.
+
+    ``planes``: the nine table columns (edge-plane normals ``n_j``) of the faces. At a pixel with ray
+    ``d``, the z-buffer's test needs the three ``w_j = d . n_j`` of one sign; a face is surely outside when
+    one ``w_j`` is below ``-m_j`` and another above ``m_j``, with ``m_j = _OUTSIDE_MARGIN * sum_k a_k
+    |n_jk|`` and ``a`` the magnitude of the ray's terms (``|u K^-1[:, 0]| + |v K^-1[:, 1]| + |K^-1[:, 2]|``):
+    far above the float32 round-off of the z-buffer's rays, table and dot products, so its test rejects
+    every such pixel too and dropping the face changes nothing. Larger boxes are kept.
+    """
+    K_inv = np.linalg.inv(K)
+    small = (col1 - col0 <= 1) & (row1 - row0 <= 1)
+    maybe = ~small
+    normals = [planes[3 * j:3 * j + 3] for j in range(3)]
+    for cols in (col0, col1):
+        for rows in (row0, row1):
+            d = [cols * K_inv[k, 0] + rows * K_inv[k, 1] + K_inv[k, 2] for k in range(3)]
+            a = [np.abs(cols * K_inv[k, 0]) + np.abs(rows * K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
+            below = np.zeros(col0.shape, bool)
+            above = np.zeros(col0.shape, bool)
+            for n in normals:
+                w = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
+                m = _OUTSIDE_MARGIN * (a[0] * np.abs(n[0]) + a[1] * np.abs(n[1]) + a[2] * np.abs(n[2]))
+                below |= w < -m
+                above |= w > m
+            maybe |= ~(below & above)
+    return maybe
+
+
 def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool, tile_size: int,
                    triangles_per_item: int, table_dtype=np.float64):
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
@@ -229,12 +263,17 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     keep = det != 0
     if cull_backfaces:
         keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
+    columns = [c[keep] for c in (*n12, *_cross(p2, p0), *_cross(p0, p1), det)]
     ids = ids[keep]
+    # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
+    # most 2 x 2) centers in their box, so that the z-buffer does not test them.
+    hit = _may_cover_a_center(columns[:9], col0[ids], col1[ids], row0[ids], row1[ids], K)
+    ids, columns = ids[hit], [c[hit] for c in columns]
     if ids.size == 0:
         return empty
     rows = np.empty((ids.size, 10), dtype=table_dtype)
-    for k, column in enumerate((*n12, *_cross(p2, p0), *_cross(p0, p1), det)):
-        rows[:, k] = column[keep]
+    for k, column in enumerate(columns):
+        rows[:, k] = column
     table[ids] = rows
 
     # (triangle, tile) pairs, grouped by tile with a counting sort; ids ascend within every tile.
@@ -274,6 +313,18 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     return item_tile, item_tris, table
 
 
+def _batched_items(item_tile: np.ndarray, item_tris: np.ndarray, n_faces: int, items_per_batch: int):
+    """Work items as int32 batches ``(NB, B)`` and ``(NB, B, C)``, ``NB`` padded to a power of two (so
+    that similar views reuse one compilation); padding and empty slots point at the zero row ``n_faces``."""
+    n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
+    padded = n_batches * items_per_batch
+    tiles = np.zeros(padded, np.int32)
+    tiles[:len(item_tile)] = item_tile
+    tris = np.full((padded, item_tris.shape[1]), n_faces, np.int32)
+    tris[:len(item_tris)] = np.where(item_tris < 0, n_faces, item_tris)
+    return tiles.reshape(n_batches, items_per_batch), tris.reshape(n_batches, items_per_batch, -1)
+
+
 # ------------------------------------------------------------------------------------------------ kernels
 
 
@@ -290,6 +341,7 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
     local = jnp.arange(tile_size * tile_size)
     local_row, local_col = local // tile_size, local % tile_size
     n_pixels = width * height
+    no_id = jnp.iinfo(jnp.int32).max
 
     def batch(args):
         tile_ids, tris = args  # (B,), (B, C)
@@ -304,19 +356,19 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
         depth = safe_divide(data[:, None, :, 9], w_sum)
         inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & (depth > near)
         depth = jnp.where(inside & on_image[..., None], depth, jnp.inf)
-        best = jnp.argmin(depth, axis=-1)
-        best_depth = jnp.take_along_axis(depth, best[..., None], axis=-1)[..., 0]
-        best_tri = jnp.take_along_axis(jnp.broadcast_to(tris[:, None, :], depth.shape), best[..., None],
-                                       axis=-1)[..., 0]
+        best_depth = jnp.min(depth, axis=-1)
+        # Exact ties go to the smaller id, within an item as across items: the result does not depend on how
+        # the triangles were binned and cut into items.
+        best_tri = jnp.min(jnp.where(depth == best_depth[..., None], tris[:, None, :], no_id), axis=-1)
         pixel = jnp.where(on_image, rows * width + cols, n_pixels)  # off-image pixels go to a dump slot
         return pixel, best_depth, jnp.where(jnp.isfinite(best_depth), best_tri, -1)
 
     pixel, depth, tri = jax.lax.map(batch, (item_tile, item_tris))
     pixel, depth, tri = pixel.reshape(-1), depth.reshape(-1), tri.reshape(-1)
     zbuffer = jnp.full(n_pixels + 1, jnp.inf, depth.dtype).at[pixel].min(depth)
-    winner = jnp.where((depth == zbuffer[pixel]) & (tri >= 0), tri, -1)
-    visible = jnp.full(n_pixels + 1, -1, jnp.int32).at[pixel].max(winner.astype(jnp.int32))
-    return visible[:n_pixels]
+    winner = jnp.where((depth == zbuffer[pixel]) & (tri >= 0), tri, no_id).astype(jnp.int32)
+    visible = jnp.full(n_pixels + 1, no_id, jnp.int32).at[pixel].min(winner)[:n_pixels]
+    return jnp.where(visible == no_id, -1, visible)
 
 
 def _sample_texture(texture: Float[Array, "Ht Wt 3"], uv: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
@@ -423,20 +475,11 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
     dtype = mesh.vertices.dtype
     item_tile, item_tris, table = _bin_triangles(mesh, camera, near, cull_backfaces, tile_size,
                                                  triangles_per_item, table_dtype=np.dtype(dtype))
-    n_faces = table.shape[0] - 1
     if len(item_tile) == 0:
         visible = jnp.full(camera.width * camera.height, -1, jnp.int32)
     else:
-        # Pad the item count to a power-of-two number of batches so that similar views reuse one compilation.
-        n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
-        padded = n_batches * items_per_batch
-        tiles = np.zeros(padded, np.int32)
-        tiles[:len(item_tile)] = item_tile
-        tris = np.full((padded, item_tris.shape[1]), n_faces, np.int32)  # n_faces: the all-zero pad row
-        tris[:len(item_tris)] = np.where(item_tris < 0, n_faces, item_tris)
+        tiles, tris = _batched_items(item_tile, item_tris, table.shape[0] - 1, items_per_batch)
         visible = _zbuffer(
-            jnp.asarray(tiles.reshape(n_batches, items_per_batch)),
-            jnp.asarray(tris.reshape(n_batches, items_per_batch, -1)),
-            jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
+            jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
             width=camera.width, height=camera.height, tile_size=tile_size, near=float(near))
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
