@@ -38,6 +38,7 @@ def load_baseline(ref: str):
     path.write_text(text)
     spec = importlib.util.spec_from_file_location("raster_baseline", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses (equinox modules) look it up
     spec.loader.exec_module(module)
     return module
 

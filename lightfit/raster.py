@@ -2,18 +2,31 @@
 
 How it works, and why:
 
-1. **Setup and binning (host, NumPy, float64).** Vertices go to camera space. Each triangle's screen bounding
-   box is computed from its vertices *clipped against the near plane* (a triangle crossing ``z = near`` is
-   bounded by its in-front vertices and its edges' crossing points, so nothing wraps around), intersected with
-   the image, and the triangle is binned into every ``tile_size x tile_size`` screen tile its box touches.
-   Each tile's list is cut into work items of ``triangles_per_item`` triangles. The number of items depends on
-   the data, which is why this step is not inside ``jit``; rasterization is not differentiated anyway.
+1. **Setup and binning (host, NumPy, float64, vectorized).** Vertices go to camera space and are projected
+   once each. A triangle's screen bounding box is the min / max of its vertices' projections; a triangle
+   crossing ``z = near`` is bounded by its in-front vertices and its edges' crossing points (so nothing wraps
+   around), and so is any box with a side within 1e-7 px of a pixel center, so that every box's pixel range is
+   exactly that of the reference clipping code (`_clipped_screen_bounds`). Boxes are intersected with the
+   image; faces whose box holds no pixel center, degenerate faces and (optionally) back faces are dropped, and
+   so are faces whose box spans at most 2 x 2 pixel centers that surely cover none of them (a float64 test
+   with a margin ~100x the z-buffer's float32 round-off; on dense meshes this removes about half the work).
+   The coverage table (edge-plane normals) is computed only for the faces left. Each face goes to every
+   ``tile_size x tile_size`` tile its box touches: a face in one tile (almost all, for dense meshes) directly,
+   larger ones expanded; a counting sort groups the (face, tile) pairs by tile, face ids ascending, and each
+   tile's list is cut into work items of ``triangles_per_item``. Faces are set up in chunks of 131,072, so
+   host temporaries stay bounded (~50 MiB) whatever the mesh; besides them the step keeps ~60 bytes per
+   face (the ``(F + 1, 10)`` table, 40 in float32); 1M faces peak at ~150 MiB with a float64 table (740
+   MiB before this scheme). The work items hold ``P`` (face, tile) pairs in at most
+   ``P / triangles_per_item + T`` items (``T`` tiles touched), and ``P <= 4 F`` when faces are smaller than a
+   tile; batching pads the item count to a power of two, at most ``2 (N + items_per_batch)``. The item count
+   depends on the data, which is why this step is not inside ``jit``; rasterization is not differentiated.
 2. **Coverage and z-buffer (jit).** For every work item, every pixel of its tile is tested against its
    triangles. The test is exact ray-triangle intersection in camera space: for the pixel ray ``d = K^-1 (u, v,
    1)``, the three numbers ``w_i = d . (v_j x v_k)`` are proportional to the perspective-correct barycentrics,
    the hit is inside when they share a sign, and the depth is ``z = v0 . (v1 x v2) / sum(w)``. Work items are
    processed in fixed-size batches with ``lax.map``, so peak memory is bounded by the batch, not the mesh.
-   A scatter-min builds the z-buffer; ties (shared edges) go to the larger triangle id, deterministically.
+   A scatter-min builds the z-buffer; exact depth ties (shared edges) go to the smaller triangle id,
+   within a work item as across items, so the result does not depend on the binning.
 3. **Attributes (jit).** For the winning triangle of each pixel: barycentrics, world position, interpolated
    (or flat) normal, albedo (vertex colors or a bilinear texture lookup), view direction.
 
@@ -211,22 +224,57 @@ def _may_cover_a_center(planes, col0, col1, row0, row1, K: np.ndarray) -> np.nda
     every such pixel too and dropping the face changes nothing. Larger boxes are kept.
     """
     K_inv = np.linalg.inv(K)
-    small = (col1 - col0 <= 1) & (row1 - row0 <= 1)
-    maybe = ~small
-    normals = [planes[3 * j:3 * j + 3] for j in range(3)]
+    # w_j at pixel (c, r) is c A_j + r B_j + C_j; a_k grows with c, r >= 0, so the margin at the box's far
+    # corner bounds the margins at all its centers.
+    a = [col1 * abs(K_inv[k, 0]) + row1 * abs(K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
+    edges = []
+    for j in range(3):
+        n = planes[3 * j:3 * j + 3]
+        coefficients = [K_inv[0, i] * n[0] + K_inv[1, i] * n[1] + K_inv[2, i] * n[2] for i in range(3)]
+        margin = _OUTSIDE_MARGIN * (a[0] * np.abs(n[0]) + a[1] * np.abs(n[1]) + a[2] * np.abs(n[2]))
+        edges.append((*coefficients, margin))
+    maybe = (col1 - col0 > 1) | (row1 - row0 > 1)
     for cols in (col0, col1):
         for rows in (row0, row1):
-            d = [cols * K_inv[k, 0] + rows * K_inv[k, 1] + K_inv[k, 2] for k in range(3)]
-            a = [np.abs(cols * K_inv[k, 0]) + np.abs(rows * K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
             below = np.zeros(col0.shape, bool)
             above = np.zeros(col0.shape, bool)
-            for n in normals:
-                w = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
-                m = _OUTSIDE_MARGIN * (a[0] * np.abs(n[0]) + a[1] * np.abs(n[1]) + a[2] * np.abs(n[2]))
-                below |= w < -m
-                above |= w > m
+            for A, B, C, margin in edges:
+                w = cols * A + rows * B + C
+                below |= w < -margin
+                above |= w > margin
             maybe |= ~(below & above)
     return maybe
+
+
+# Faces set up per chunk: host temporaries stay at about 400 bytes x this, whatever the mesh size.
+_FACE_CHUNK = 1 << 17
+
+
+def _setup_faces(xyz, corners, K: np.ndarray, near: float, cull_backfaces: bool, width: int, height: int):
+    """Binned faces of one chunk: ``(index, (col0, col1, row0, row1), table rows (n, 10) float64)``."""
+    (umin, umax, vmin, vmax), any_in_front = _screen_bounds(xyz, corners, K, near)
+    col0 = np.clip(np.ceil(umin), 0, width)
+    col1 = np.clip(np.floor(umax), -1, width - 1)
+    row0 = np.clip(np.ceil(vmin), 0, height)
+    row1 = np.clip(np.floor(vmax), -1, height - 1)
+    ids = np.flatnonzero(any_in_front & (col0 <= col1) & (row0 <= row1))
+    col0, col1, row0, row1 = col0[ids], col1[ids], row0[ids], row1[ids]
+
+    # The coverage table, only for faces whose box holds a pixel center.
+    p0, p1, p2 = (tuple(c[i[ids]] for c in xyz) for i in corners)
+    n12 = _cross(p1, p2)
+    det = np.einsum("fi,fi->f", np.stack(p0, axis=1), np.stack(n12, axis=1))  # the old rounding, bit for bit
+    keep = det != 0
+    if cull_backfaces:
+        keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
+    columns = (*n12, *_cross(p2, p0), *_cross(p0, p1), det)
+    # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
+    # most 2 x 2) centers in their box, so that the z-buffer does not test them.
+    keep &= _may_cover_a_center(columns[:9], col0, col1, row0, row1, K)
+    rows = np.empty((int(keep.sum()), 10))
+    for k, column in enumerate(columns):
+        rows[:, k] = column[keep]
+    return ids[keep], tuple(x[keep].astype(np.int64) for x in (col0, col1, row0, row1)), rows
 
 
 def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool, tile_size: int,
@@ -241,46 +289,25 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     vertices = _rows_matmul(np.asarray(mesh.vertices, dtype=np.float64), R.T) + t
     xyz = tuple(np.ascontiguousarray(vertices[:, k]) for k in range(3))
     faces = np.asarray(mesh.faces)
-    corners = tuple(np.ascontiguousarray(faces[:, k]) for k in range(3))
     n_faces = faces.shape[0]
-    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
-    empty = np.zeros(0, np.int64), np.zeros((0, triangles_per_item), np.int64), table
-
-    (umin, umax, vmin, vmax), any_in_front = _screen_bounds(xyz, corners, K, near)
     width, height = camera.width, camera.height
-    col0 = np.clip(np.ceil(umin), 0, width)
-    col1 = np.clip(np.floor(umax), -1, width - 1)
-    row0 = np.clip(np.ceil(vmin), 0, height)
-    row1 = np.clip(np.floor(vmax), -1, height - 1)
-    ids = np.flatnonzero(any_in_front & (col0 <= col1) & (row0 <= row1))
+    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
+    parts = []
+    for start in range(0, n_faces, _FACE_CHUNK):
+        chunk = faces[start:start + _FACE_CHUNK]
+        corners = tuple(np.ascontiguousarray(chunk[:, k]) for k in range(3))
+        ids, box, rows = _setup_faces(xyz, corners, K, near, cull_backfaces, width, height)
+        ids += start
+        table[ids] = rows
+        parts.append((ids, *box))
+    ids, col0, col1, row0, row1 = (np.concatenate(x) for x in zip(*parts, strict=True))
     if ids.size == 0:
-        return empty
-
-    # The coverage table, only for faces whose box holds a pixel center.
-    p0, p1, p2 = (tuple(c[i[ids]] for c in xyz) for i in corners)
-    n12 = _cross(p1, p2)
-    det = np.einsum("fi,fi->f", np.stack(p0, axis=1), np.stack(n12, axis=1))  # the old rounding, bit for bit
-    keep = det != 0
-    if cull_backfaces:
-        keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
-    columns = [c[keep] for c in (*n12, *_cross(p2, p0), *_cross(p0, p1), det)]
-    ids = ids[keep]
-    # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
-    # most 2 x 2) centers in their box, so that the z-buffer does not test them.
-    hit = _may_cover_a_center(columns[:9], col0[ids], col1[ids], row0[ids], row1[ids], K)
-    ids, columns = ids[hit], [c[hit] for c in columns]
-    if ids.size == 0:
-        return empty
-    rows = np.empty((ids.size, 10), dtype=table_dtype)
-    for k, column in enumerate(columns):
-        rows[:, k] = column
-    table[ids] = rows
+        return np.zeros(0, np.int64), np.zeros((0, triangles_per_item), np.int64), table
 
     # (triangle, tile) pairs, grouped by tile with a counting sort; ids ascend within every tile.
     tiles_x = -(-width // tile_size)
     n_tiles = tiles_x * -(-height // tile_size)
-    tx0, tx1 = (col0[ids] // tile_size).astype(np.int64), (col1[ids] // tile_size).astype(np.int64)
-    ty0, ty1 = (row0[ids] // tile_size).astype(np.int64), (row1[ids] // tile_size).astype(np.int64)
+    tx0, tx1, ty0, ty1 = col0 // tile_size, col1 // tile_size, row0 // tile_size, row1 // tile_size
     nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
     counts = nx * ny
     tile = ty0 * tiles_x + tx0

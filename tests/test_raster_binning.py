@@ -125,6 +125,15 @@ def test_binning_is_exact_whatever_the_tiling_and_the_tiny_face_cull(soup, monke
             np.testing.assert_array_equal(view, unculled)
 
 
+def test_face_chunks_do_not_change_the_work_items(soup, monkeypatch):
+    camera = random_camera(np.random.default_rng(3))
+    whole = raster._bin_triangles(soup, camera, NEAR, False, 8, 32)
+    monkeypatch.setattr(raster, "_FACE_CHUNK", 37)
+    chunked = raster._bin_triangles(soup, camera, NEAR, False, 8, 32)
+    for a, b in zip(whole, chunked, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_tiny_face_cull_drops_most_subpixel_faces():
     """A dense sphere (faces ~0.4 px across): most faces whose box holds a pixel center cover none."""
     import trimesh
