@@ -9,7 +9,7 @@ How it works, and why:
    exactly that of the reference clipping code (`_clipped_screen_bounds`). Boxes are intersected with the
    image; faces whose box holds no pixel center, degenerate faces and (optionally) back faces are dropped, and
    so are faces whose box spans at most 2 x 2 pixel centers that surely cover none of them (a float64 test
-   with a margin ~100x the z-buffer's float32 round-off; on dense meshes this removes about half the work).
+   with a margin ~100x the z-buffer's float32 round-off; half the work items at 1M faces on 512²).
    The coverage table (edge-plane normals) is computed only for the faces left. Each face goes to every
    ``tile_size x tile_size`` tile its box touches: a face in one tile (almost all, for dense meshes) directly,
    larger ones expanded; a counting sort groups the (face, tile) pairs by tile, face ids ascending, and each
