@@ -2,18 +2,31 @@
 
 How it works, and why:
 
-1. **Setup and binning (host, NumPy, float64).** Vertices go to camera space. Each triangle's screen bounding
-   box is computed from its vertices *clipped against the near plane* (a triangle crossing ``z = near`` is
-   bounded by its in-front vertices and its edges' crossing points, so nothing wraps around), intersected with
-   the image, and the triangle is binned into every ``tile_size x tile_size`` screen tile its box touches.
-   Each tile's list is cut into work items of ``triangles_per_item`` triangles. The number of items depends on
-   the data, which is why this step is not inside ``jit``; rasterization is not differentiated anyway.
+1. **Setup and binning (host, NumPy, float64, vectorized).** Vertices go to camera space and are projected
+   once each. A triangle's screen bounding box is the min / max of its vertices' projections; a triangle
+   crossing ``z = near`` is bounded by its in-front vertices and its edges' crossing points (so nothing wraps
+   around), and so is any box with a side within 1e-7 px of a pixel center, so that every box's pixel range is
+   exactly that of the reference clipping code (`_clipped_screen_bounds`). Boxes are intersected with the
+   image; faces whose box holds no pixel center, degenerate faces and (optionally) back faces are dropped, and
+   so are faces whose box spans at most 2 x 2 pixel centers that surely cover none of them (a float64 test
+   with a margin ~100x the z-buffer's float32 round-off; half the work items at 1M faces on 512²).
+   The coverage table (edge-plane normals) is computed only for the faces left. Each face goes to every
+   ``tile_size x tile_size`` tile its box touches: a face in one tile (almost all, for dense meshes) directly,
+   larger ones expanded; a counting sort groups the (face, tile) pairs by tile, face ids ascending, and each
+   tile's list is cut into work items of ``triangles_per_item``. Faces are set up in chunks of 131,072, so
+   host temporaries stay bounded (~50 MiB) whatever the mesh; besides them the step keeps ~60 bytes per
+   face (the ``(F + 1, 10)`` table, 40 in float32); 1M faces peak at ~150 MiB with a float64 table (740
+   MiB before this scheme). The work items hold ``P`` (face, tile) pairs in at most
+   ``P / triangles_per_item + T`` items (``T`` tiles touched), and ``P <= 4 F`` when faces are smaller than a
+   tile; batching pads the item count to a power of two, at most ``2 (N + items_per_batch)``. The item count
+   depends on the data, which is why this step is not inside ``jit``; rasterization is not differentiated.
 2. **Coverage and z-buffer (jit).** For every work item, every pixel of its tile is tested against its
    triangles. The test is exact ray-triangle intersection in camera space: for the pixel ray ``d = K^-1 (u, v,
    1)``, the three numbers ``w_i = d . (v_j x v_k)`` are proportional to the perspective-correct barycentrics,
    the hit is inside when they share a sign, and the depth is ``z = v0 . (v1 x v2) / sum(w)``. Work items are
    processed in fixed-size batches with ``lax.map``, so peak memory is bounded by the batch, not the mesh.
-   A scatter-min builds the z-buffer; ties (shared edges) go to the larger triangle id, deterministically.
+   A scatter-min builds the z-buffer; exact depth ties (shared edges) go to the smaller triangle id,
+   within a work item as across items, so the result does not depend on the binning.
 3. **Attributes (jit).** For the winning triangle of each pixel: barycentrics, world position, interpolated
    (or flat) normal, albedo (vertex colors or a bilinear texture lookup), view direction.
 
@@ -136,59 +149,207 @@ def _clipped_screen_bounds(tri_cam: np.ndarray, K: np.ndarray, near: float):
     return np.stack([umin, umax, vmin, vmax], axis=1), valid.any(axis=1)
 
 
+def _rows_matmul(a: np.ndarray, b: np.ndarray, rows: int = 8192) -> np.ndarray:
+    """``a @ b`` for a tall ``a`` ``(N, 3)``, in blocks of ``rows``: each block is below OpenBLAS's threading
+    threshold, so a loaded machine does not stall on its threads (one tall product took 0.3 s instead of
+    0.01 s at load 9 on 2 cores); the result is the same, bit for bit."""
+    out = np.empty((a.shape[0], b.shape[1]))
+    for start in range(0, a.shape[0], rows):
+        np.matmul(a[start:start + rows], b, out=out[start:start + rows])
+    return out
+
+
+def _cross(a, b):
+    """``a x b`` for vectors given as three coordinate arrays: the operations (and bits) of ``np.cross``."""
+    ax, ay, az = a
+    bx, by, bz = b
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+# A screen bound closer than this (pixels) to an integer is recomputed by `_clipped_screen_bounds`, so
+# that the pixel range of every box does not depend on the rounding of the fast per-vertex projection
+# (which differs from it by ~1e-13 px).
+_BOUND_EXACT_BAND = 1e-7
+
+
+def _screen_bounds(xyz, corners, K: np.ndarray, near: float):
+    """`_clipped_screen_bounds` of every face, from per-vertex projections: ``(umin, umax, vmin, vmax)``
+    (each ``(F,)``) and the any-in-front mask. ``xyz``: camera-space vertex coordinates ``(x, y, z)``,
+    each ``(V,)``; ``corners``: the faces' vertex indices ``(i0, i1, i2)``, each ``(F,)``.
+
+    Faces with every vertex in front of the near plane (almost all) take the min / max of their vertices'
+    projections; faces crossing the plane, and boxes with a side within `_BOUND_EXACT_BAND` of a pixel center,
+    are recomputed by `_clipped_screen_bounds` itself, so the pixel ranges are exactly the ones it gives.
+    """
+    x, y, z = xyz
+    front = z >= near
+    depth = np.where(front, z, 1.0)
+    u = (K[0, 0] * x + K[0, 1] * y + K[0, 2] * z) / depth
+    v = (K[1, 0] * x + K[1, 1] * y + K[1, 2] * z) / depth
+    i0, i1, i2 = corners
+    f0, f1, f2 = front[i0], front[i1], front[i2]
+    all_front = f0 & f1 & f2
+    any_front = f0 | f1 | f2
+    u0, u1, u2 = u[i0], u[i1], u[i2]
+    v0, v1, v2 = v[i0], v[i1], v[i2]
+    bounds = [np.minimum(np.minimum(u0, u1), u2), np.maximum(np.maximum(u0, u1), u2),
+              np.minimum(np.minimum(v0, v1), v2), np.maximum(np.maximum(v0, v1), v2)]
+    redo = any_front & ~all_front
+    for b in bounds:
+        redo |= np.abs(b - np.rint(b)) <= _BOUND_EXACT_BAND
+    redo = np.flatnonzero(redo & any_front)
+    if redo.size:
+        tri = np.stack([np.stack([c[i[redo]] for c in xyz], axis=1) for i in corners], axis=1)  # (R, 3, 3)
+        exact, _ = _clipped_screen_bounds(tri, K, near)
+        for k, b in enumerate(bounds):
+            b[redo] = exact[:, k]
+    for b, outside in zip(bounds, (np.inf, -np.inf, np.inf, -np.inf), strict=True):
+        b[~any_front] = outside
+    return bounds, any_front
+
+
+# Margin of the "surely outside" test, relative to the scale of each edge function (see
+# `_may_cover_a_center`): ~100x the float32 round-off of the z-buffer's own test, ~0.01 px at f ~ 500 px.
+_OUTSIDE_MARGIN = 1e-5
+
+
+def _may_cover_a_center(planes, col0, col1, row0, row1, K: np.ndarray) -> np.ndarray:
+    """False for faces whose box spans at most 2 x 2 pixel centers and which surely cover none of them.
+
+    ``planes``: the nine table columns (edge-plane normals ``n_j``) of the faces. At a pixel with ray
+    ``d``, the z-buffer's test needs the three ``w_j = d . n_j`` of one sign; a face is surely outside when
+    one ``w_j`` is below ``-m_j`` and another above ``m_j``, with ``m_j = _OUTSIDE_MARGIN * sum_k a_k
+    |n_jk|`` and ``a`` the magnitude of the ray's terms (``|u K^-1[:, 0]| + |v K^-1[:, 1]| + |K^-1[:, 2]|``):
+    far above the float32 round-off of the z-buffer's rays, table and dot products, so its test rejects
+    every such pixel too and dropping the face changes nothing. Larger boxes are kept.
+    """
+    K_inv = np.linalg.inv(K)
+    # w_j at pixel (c, r) is c A_j + r B_j + C_j; a_k grows with c, r >= 0, so the margin at the box's far
+    # corner bounds the margins at all its centers.
+    a = [col1 * abs(K_inv[k, 0]) + row1 * abs(K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
+    edges = []
+    for j in range(3):
+        n = planes[3 * j:3 * j + 3]
+        coefficients = [K_inv[0, i] * n[0] + K_inv[1, i] * n[1] + K_inv[2, i] * n[2] for i in range(3)]
+        margin = _OUTSIDE_MARGIN * (a[0] * np.abs(n[0]) + a[1] * np.abs(n[1]) + a[2] * np.abs(n[2]))
+        edges.append((*coefficients, margin))
+    maybe = (col1 - col0 > 1) | (row1 - row0 > 1)
+    for cols in (col0, col1):
+        for rows in (row0, row1):
+            below = np.zeros(col0.shape, bool)
+            above = np.zeros(col0.shape, bool)
+            for A, B, C, margin in edges:
+                w = cols * A + rows * B + C
+                below |= w < -margin
+                above |= w > margin
+            maybe |= ~(below & above)
+    return maybe
+
+
+# Faces set up per chunk: host temporaries stay at about 400 bytes x this, whatever the mesh size.
+_FACE_CHUNK = 1 << 17
+
+
+def _setup_faces(xyz, corners, K: np.ndarray, near: float, cull_backfaces: bool, width: int, height: int):
+    """Binned faces of one chunk: ``(index, (col0, col1, row0, row1), table rows (n, 10) float64)``."""
+    (umin, umax, vmin, vmax), any_in_front = _screen_bounds(xyz, corners, K, near)
+    col0 = np.clip(np.ceil(umin), 0, width)
+    col1 = np.clip(np.floor(umax), -1, width - 1)
+    row0 = np.clip(np.ceil(vmin), 0, height)
+    row1 = np.clip(np.floor(vmax), -1, height - 1)
+    ids = np.flatnonzero(any_in_front & (col0 <= col1) & (row0 <= row1))
+    col0, col1, row0, row1 = col0[ids], col1[ids], row0[ids], row1[ids]
+
+    # The coverage table, only for faces whose box holds a pixel center.
+    p0, p1, p2 = (tuple(c[i[ids]] for c in xyz) for i in corners)
+    n12 = _cross(p1, p2)
+    det = np.einsum("fi,fi->f", np.stack(p0, axis=1), np.stack(n12, axis=1))  # the old rounding, bit for bit
+    keep = det != 0
+    if cull_backfaces:
+        keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
+    columns = (*n12, *_cross(p2, p0), *_cross(p0, p1), det)
+    # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
+    # most 2 x 2) centers in their box, so that the z-buffer does not test them.
+    keep &= _may_cover_a_center(columns[:9], col0, col1, row0, row1, K)
+    rows = np.empty((int(keep.sum()), 10))
+    for k, column in enumerate(columns):
+        rows[:, k] = column[keep]
+    return ids[keep], tuple(x[keep].astype(np.int64) for x in (col0, col1, row0, row1)), rows
+
+
 def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool, tile_size: int,
-                   triangles_per_item: int):
+                   triangles_per_item: int, table_dtype=np.float64):
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
-    triangle table ``(F, 10)``: the three edge-plane normals ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``."""
+    triangle table ``(F + 1, 10)`` in ``table_dtype`` (rows of binned faces: the three edge-plane normals
+    ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``, computed in float64; other rows and the last
+    are 0)."""
     K = np.asarray(camera.K, dtype=np.float64)
     R = np.asarray(camera.R, dtype=np.float64)
     t = np.asarray(camera.t, dtype=np.float64)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) @ R.T + t
+    vertices = _rows_matmul(np.asarray(mesh.vertices, dtype=np.float64), R.T) + t
+    xyz = tuple(np.ascontiguousarray(vertices[:, k]) for k in range(3))
     faces = np.asarray(mesh.faces)
-    tri = vertices[faces]  # (F, 3, 3)
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    n12, n20, n01 = np.cross(v1, v2), np.cross(v2, v0), np.cross(v0, v1)
-    det = np.einsum("fi,fi->f", v0, n12)
-    table = np.concatenate([n12, n20, n01, det[:, None]], axis=1)
-
-    bounds, any_in_front = _clipped_screen_bounds(tri, K, near)
+    n_faces = faces.shape[0]
     width, height = camera.width, camera.height
-    col0 = np.clip(np.ceil(bounds[:, 0]), 0, width)
-    col1 = np.clip(np.floor(bounds[:, 1]), -1, width - 1)
-    row0 = np.clip(np.ceil(bounds[:, 2]), 0, height)
-    row1 = np.clip(np.floor(bounds[:, 3]), -1, height - 1)
-    keep = any_in_front & (col0 <= col1) & (row0 <= row1) & (det != 0)
-    if cull_backfaces:
-        keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
-    ids = np.flatnonzero(keep)
-    tiles_x = -(-width // tile_size)
-    tx0, tx1 = (col0[ids] // tile_size).astype(np.int64), (col1[ids] // tile_size).astype(np.int64)
-    ty0, ty1 = (row0[ids] // tile_size).astype(np.int64), (row1[ids] // tile_size).astype(np.int64)
-    nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
-    counts = nx * ny
-    total = int(counts.sum())
-    if total == 0:
+    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
+    parts = []
+    for start in range(0, n_faces, _FACE_CHUNK):
+        chunk = faces[start:start + _FACE_CHUNK]
+        corners = tuple(np.ascontiguousarray(chunk[:, k]) for k in range(3))
+        ids, box, rows = _setup_faces(xyz, corners, K, near, cull_backfaces, width, height)
+        ids += start
+        table[ids] = rows
+        parts.append((ids, *box))
+    ids, col0, col1, row0, row1 = (np.concatenate(x) for x in zip(*parts, strict=True))
+    if ids.size == 0:
         return np.zeros(0, np.int64), np.zeros((0, triangles_per_item), np.int64), table
 
-    # Expand every triangle into the tiles its box touches.
-    starts = np.repeat(np.cumsum(counts) - counts, counts)
-    offset = np.arange(total) - starts
-    rep_nx = np.repeat(nx, counts)
-    tile = (np.repeat(ty0, counts) + offset // rep_nx) * tiles_x + np.repeat(tx0, counts) + offset % rep_nx
-    tri_of_pair = np.repeat(ids, counts)
-    order = np.argsort(tile, kind="stable")
+    # (triangle, tile) pairs, grouped by tile with a counting sort; ids ascend within every tile.
+    tiles_x = -(-width // tile_size)
+    n_tiles = tiles_x * -(-height // tile_size)
+    tx0, tx1, ty0, ty1 = col0 // tile_size, col1 // tile_size, row0 // tile_size, row1 // tile_size
+    nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
+    counts = nx * ny
+    tile = ty0 * tiles_x + tx0
+    tri_of_pair = ids
+    multi = np.flatnonzero(counts > 1)
+    if multi.size:  # boxes over several tiles (few for dense meshes): expand those alone
+        m_counts = counts[multi]
+        offset = np.arange(int(m_counts.sum())) - np.repeat(np.cumsum(m_counts) - m_counts, m_counts)
+        m_nx = np.repeat(nx[multi], m_counts)
+        m_tile = np.repeat(tile[multi], m_counts) + (offset // m_nx) * tiles_x + offset % m_nx
+        single = counts == 1
+        tile = np.concatenate([tile[single], m_tile])
+        tri_of_pair = np.concatenate([ids[single], np.repeat(ids[multi], m_counts)])
+        order = np.lexsort((tri_of_pair, tile))
+    else:
+        order = np.argsort(tile, kind="stable")
     tile, tri_of_pair = tile[order], tri_of_pair[order]
+    total = tile.size
 
     # Cut each tile's list into items of `triangles_per_item`.
-    unique_tiles, first, per_tile = np.unique(tile, return_index=True, return_counts=True)
-    rank = np.arange(total) - np.repeat(first, per_tile)
+    per_tile = np.bincount(tile, minlength=n_tiles)
+    first = np.cumsum(per_tile) - per_tile
+    rank = np.arange(total) - first[tile]
     items_per_tile = -(-per_tile // triangles_per_item)
     item_base = np.cumsum(items_per_tile) - items_per_tile
-    item = np.repeat(item_base, per_tile) + rank // triangles_per_item
+    item = item_base[tile] + rank // triangles_per_item
     item_tris = np.full((int(items_per_tile.sum()), triangles_per_item), -1, dtype=np.int64)
     item_tris[item, rank % triangles_per_item] = tri_of_pair
-    item_tile = np.repeat(unique_tiles, items_per_tile)
+    item_tile = np.repeat(np.arange(n_tiles), items_per_tile)
     return item_tile, item_tris, table
+
+
+def _batched_items(item_tile: np.ndarray, item_tris: np.ndarray, n_faces: int, items_per_batch: int):
+    """Work items as int32 batches ``(NB, B)`` and ``(NB, B, C)``, ``NB`` padded to a power of two (so
+    that similar views reuse one compilation); padding and empty slots point at the zero row ``n_faces``."""
+    n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
+    padded = n_batches * items_per_batch
+    tiles = np.zeros(padded, np.int32)
+    tiles[:len(item_tile)] = item_tile
+    tris = np.full((padded, item_tris.shape[1]), n_faces, np.int32)
+    tris[:len(item_tris)] = np.where(item_tris < 0, n_faces, item_tris)
+    return tiles.reshape(n_batches, items_per_batch), tris.reshape(n_batches, items_per_batch, -1)
 
 
 # ------------------------------------------------------------------------------------------------ kernels
@@ -207,6 +368,7 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
     local = jnp.arange(tile_size * tile_size)
     local_row, local_col = local // tile_size, local % tile_size
     n_pixels = width * height
+    no_id = jnp.iinfo(jnp.int32).max
 
     def batch(args):
         tile_ids, tris = args  # (B,), (B, C)
@@ -221,19 +383,19 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
         depth = safe_divide(data[:, None, :, 9], w_sum)
         inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & (depth > near)
         depth = jnp.where(inside & on_image[..., None], depth, jnp.inf)
-        best = jnp.argmin(depth, axis=-1)
-        best_depth = jnp.take_along_axis(depth, best[..., None], axis=-1)[..., 0]
-        best_tri = jnp.take_along_axis(jnp.broadcast_to(tris[:, None, :], depth.shape), best[..., None],
-                                       axis=-1)[..., 0]
+        best_depth = jnp.min(depth, axis=-1)
+        # Exact ties go to the smaller id, within an item as across items: the result does not depend on how
+        # the triangles were binned and cut into items.
+        best_tri = jnp.min(jnp.where(depth == best_depth[..., None], tris[:, None, :], no_id), axis=-1)
         pixel = jnp.where(on_image, rows * width + cols, n_pixels)  # off-image pixels go to a dump slot
         return pixel, best_depth, jnp.where(jnp.isfinite(best_depth), best_tri, -1)
 
     pixel, depth, tri = jax.lax.map(batch, (item_tile, item_tris))
     pixel, depth, tri = pixel.reshape(-1), depth.reshape(-1), tri.reshape(-1)
     zbuffer = jnp.full(n_pixels + 1, jnp.inf, depth.dtype).at[pixel].min(depth)
-    winner = jnp.where((depth == zbuffer[pixel]) & (tri >= 0), tri, -1)
-    visible = jnp.full(n_pixels + 1, -1, jnp.int32).at[pixel].max(winner.astype(jnp.int32))
-    return visible[:n_pixels]
+    winner = jnp.where((depth == zbuffer[pixel]) & (tri >= 0), tri, no_id).astype(jnp.int32)
+    visible = jnp.full(n_pixels + 1, no_id, jnp.int32).at[pixel].min(winner)[:n_pixels]
+    return jnp.where(visible == no_id, -1, visible)
 
 
 def _sample_texture(texture: Float[Array, "Ht Wt 3"], uv: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
@@ -337,23 +499,14 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
     Returns:
         A `GBuffer` of shape ``(H, W)``; an object outside the view gives an all-background buffer.
     """
-    item_tile, item_tris, table = _bin_triangles(mesh, camera, near, cull_backfaces, tile_size,
-                                                 triangles_per_item)
     dtype = mesh.vertices.dtype
-    n_faces = table.shape[0]
+    item_tile, item_tris, table = _bin_triangles(mesh, camera, near, cull_backfaces, tile_size,
+                                                 triangles_per_item, table_dtype=np.dtype(dtype))
     if len(item_tile) == 0:
         visible = jnp.full(camera.width * camera.height, -1, jnp.int32)
     else:
-        # Pad the item count to a power-of-two number of batches so that similar views reuse one compilation.
-        n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
-        padded = n_batches * items_per_batch
-        item_tile = np.concatenate([item_tile, np.zeros(padded - len(item_tile), np.int64)])
-        item_tris = np.concatenate([item_tris, np.full((padded - len(item_tris), item_tris.shape[1]), -1)])
-        item_tris = np.where(item_tris < 0, n_faces, item_tris)  # -1 -> the all-zero pad row
-        table = np.concatenate([table, np.zeros((1, table.shape[1]))])
+        tiles, tris = _batched_items(item_tile, item_tris, table.shape[0] - 1, items_per_batch)
         visible = _zbuffer(
-            jnp.asarray(item_tile.reshape(n_batches, items_per_batch), jnp.int32),
-            jnp.asarray(item_tris.reshape(n_batches, items_per_batch, -1), jnp.int32),
-            jnp.asarray(table, dtype), jnp.linalg.inv(camera.K).astype(dtype),
+            jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
             width=camera.width, height=camera.height, tile_size=tile_size, near=float(near))
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
