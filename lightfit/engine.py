@@ -452,9 +452,18 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
 
 @functools.partial(jax.jit, static_argnames=("free", "options"))
 def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
-    """The compiled program: fit every member of a stacked batch (leading axis; vmapped, so a batch axis
-    placed on several devices is split across them) and return the stacked `EngineOutput`."""
+    """The compiled program: fit every member of a stacked batch (leading axis, vmapped) and return the
+    stacked `EngineOutput`."""
     return jax.vmap(lambda member: fit_member(member, free, options))(members)
+
+
+def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:
+    """`fit_program` with the batch axis (a multiple of the device count) sharded over ``devices``: one program
+    compiled for all of them, each computing its own members."""
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+        members = jax.device_put(members, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
+    return fit_program(members, free, options)
 
 
 # ------------------------------------------------------------------------------------ gradients of a fit

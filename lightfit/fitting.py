@@ -8,9 +8,10 @@ one re-weighting and one template handling. Members are grouped by static struct
 free parameters, precision, pixel bucket); each group is one compiled, vmapped program (its batch padded to a
 power of two, and sharded over the given devices), and the host turns the numbers into `FitResult` words.
 
-**Devices.** With several local devices a group's batch axis is sharded over a 1-D `jax.sharding.Mesh`
-named ``"batch"`` (`NamedSharding` with ``PartitionSpec("batch")``). Across hosts, start every process with
-``jax.distributed.initialize()``, give each process its own slice of the captures and call `fit_batch` there.
+**Devices.** With several local devices a group's batch is split evenly across them
+(`lightfit.engine.fit_on_devices`: each device fits its own members, no communication). Across hosts, start
+every process with ``jax.distributed.initialize()``, give each process its own slice of the captures and
+call `fit_batch` there.
 
 **Failures stay per member.** optimistix runs with ``throw=False`` and every member keeps its own status; a
 group whose program raises is re-run member by member, and a member that still raises gets its exception in
@@ -25,11 +26,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh as DeviceMesh
-from jax.sharding import NamedSharding, PartitionSpec
 
 from lightfit.effects import Effects
-from lightfit.engine import EngineInput, NoiseParameters, fit_program
+from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters
 from lightfit.problem import Observation, Problem, build_problem
@@ -176,10 +175,7 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
         stacked = jax.tree_util.tree_map(lambda x: jnp.expand_dims(x, 0), padded[0])
     else:
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
-    if len(devices) > 1:
-        sharding = NamedSharding(DeviceMesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
-        stacked = jax.device_put(stacked, sharding)
-    out = jax.device_get(fit_program(stacked, free, options))
+    out = jax.device_get(fit_on_devices(stacked, free, options, devices))
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
     return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
 

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lightfit.engine import NoiseParameters, assess_solution, covariance_from_jacobian
+from lightfit.geometry import angle_between_deg
 from lightfit.params import FreeParameters, Parameterization, natural_units
 from lightfit.problem import Problem, model_values, residuals_and_jacobian
 from lightfit.result import FitResult, status_text
@@ -138,8 +139,7 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
     directions = [_direction_toward(light, center) for light in rig.lights]
     for i in range(len(directions)):
         for j in range(i + 1, len(directions)):
-            angle = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(directions[i], directions[j])),
-                                                directions[i] @ directions[j])))
+            angle = float(angle_between_deg(directions[i], directions[j]))
             # Seen by the data: their intensities trade one for one in every channel. The fitted angle alone misses
             # lights 1 degree apart when the fit parks one of them a few degrees off at a small intensity.
             rho = _intensity_correlation(names, correlation, i, j)

@@ -60,8 +60,7 @@ def test_batch_equals_single_fits(problems):
                                    np.asarray(single.rig.lights[0].direction), atol=1e-4)
         np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
         assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
-        fitted = np.asarray(result.rig.lights[0].direction, np.float64)
-        error = np.degrees(np.arctan2(np.linalg.norm(np.cross(fitted, truth)), fitted @ truth))
+        error = lf.angle_between_deg(result.rig.lights[0].direction, truth)
         assert error < 4 * result.direction_std_deg[0]
 
 
@@ -109,7 +108,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
     import numpy as np, trimesh, jax
     import lightfit as lf
     from lightfit.fitting import fit_batch, prepare
-    assert len(jax.devices()) == 4, jax.devices()
+    assert len(jax.devices()) == 2, jax.devices()
     material = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
     mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
     effects, free, _ = prepare(mesh, material, kinds=("directional",))
@@ -133,10 +132,12 @@ SHARDED_SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_batch_equals_single_device():
-    """With 4 forced host devices the batch axis is sharded (6 members padded to 8) and gives the same
+    """With 2 forced host devices the batch axis is sharded (6 members padded to 8) and gives the same
     results as one device, to 1% of a standard error (float32 reductions run in another order, so the
-    iterates differ in the last bits and the solver may stop one step apart)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    iterates differ in the last bits and the solver may stop one step apart). Two, not more: with more
+    virtual CPU devices than cores (4 on this 2-core machine) XLA's CPU backend deadlocked in the loops'
+    cross-device predicates."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
                                timeout=600)
@@ -144,7 +145,7 @@ def test_sharded_batch_equals_single_device():
     import json
 
     out = json.loads(completed.stdout)
-    assert out["sharded"]["devices"] == 4 and out["single"]["devices"] == 1
+    assert out["sharded"]["devices"] == 2 and out["single"]["devices"] == 1
     assert out["sharded"]["status"] == ["converged"] * 6
     difference = np.abs(np.asarray(out["sharded"]["values"]) - np.asarray(out["single"]["values"]))
     assert np.all(difference <= 0.01 * np.asarray(out["single"]["std"]) + 1e-7), difference.max()

@@ -30,7 +30,7 @@ def unit(v):
 
 
 def angle_deg(a, b) -> float:
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(unit(a), unit(b))), unit(a) @ unit(b))))
+    return float(lf.angle_between_deg(a, b))
 
 
 def stack(trees):

@@ -358,7 +358,7 @@ def test_fit_terminates_flags_and_errors(case, dtype):
     for index, (light, fit_light) in enumerate(zip(capture.rig.lights, result.rig.lights, strict=True)):
         if light.kind != "directional" or f"lights[{index}].direction.u" in skip:
             continue
-        angle = np.degrees(np.arccos(np.clip(unit(light.direction) @ unit(fit_light.direction), -1.0, 1.0)))
+        angle = float(lf.angle_between_deg(light.direction, fit_light.direction))
         std = result.direction_std_deg[index]
         assert angle <= ERROR_MULTIPLE * std, f"lights[{index}] direction off {angle:.3g} deg (std {std:.3g})"
     if any(COINCIDE in flag for flag in flags):
