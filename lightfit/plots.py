@@ -3,15 +3,16 @@ and ``convergence.png`` (cost per solver step, log scale).
 
 Matplotlib is imported lazily, inside the functions, and only its object-oriented API is used (a
 ``Figure`` on an Agg canvas): nothing here touches pyplot's global state or the process's backend.
-Figures are written atomically (a temporary file in the same folder, then ``os.replace``).
+Figures are written atomically (`lightfit.capture.atomic`: a temporary file in the same folder, then
+``os.replace``), with the umask's file mode.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -75,7 +76,8 @@ def view_panels(capture, result, views: Sequence | None = None) -> list[ViewPane
             values = np.clip(np.asarray(values, dtype=np.float64), 0.0, 1.0)
             return values if encoded else linear_to_srgb_np(values)
 
-        panels.append(ViewPanels(view.name, display(view.pixels, srgb), display(stored, srgb), residual, label))
+        panels.append(ViewPanels(view.name, display(view.pixels, srgb), display(stored, srgb), residual,
+                                 label))
     return panels
 
 
@@ -89,14 +91,11 @@ def _new_figure(width_in: float, height_in: float):
 
 
 def _save(figure, path: str | os.PathLike) -> Path:
+    from lightfit.capture.atomic import atomic_path
+
     path = Path(path)
-    temp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
+    with atomic_path(path) as temp:
         figure.savefig(temp, format="png")
-        os.replace(temp, path)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -110,7 +109,7 @@ def save_fit_figure(path: str | os.PathLike, panels: Sequence[ViewPanels], *, ti
     if title:
         figure.suptitle(title, fontsize=10)
     axes = figure.subplots(max(len(shown), 1), 3, squeeze=False)
-    for row, panel in zip(axes, shown):
+    for row, panel in zip(axes, shown, strict=False):  # one row of axes even when there is no panel
         finite = np.abs(panel.residual[np.isfinite(panel.residual)])
         limit = float(np.percentile(finite, 99)) if finite.size else 1.0
         limit = max(limit, 3.0 if "sigma" in panel.residual_label else 1e-6)

@@ -109,7 +109,7 @@ def _finite_or_none(x: float):
 def result_to_json(result: FitResult, *, extra: dict | None = None) -> dict:
     """A JSON-serializable dict: the fitted rig (capture-format lights), values with standard errors
     (``null`` where not constrained), covariance and correlations, statistics, status, flags and timing."""
-    from lightfit.capture import rig_to_json  # the capture format owns light serialization
+    from lightfit.capture.serialize import rig_to_json  # the capture format owns light serialization
 
     parameters = {
         name: {"value": float(value), "std": float(std) if ok else None, "constrained": bool(ok)}

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import stat
 from pathlib import Path
 
 import cv2
@@ -174,7 +176,7 @@ def test_truth_round_trip(tmp_path, truth_rig, material):
     assert (back.seed, back.scene, back.extra, back.noise) == (7, "sphere", {"tier": "easy"}, truth.noise)
     assert back.rig.kinds == truth_rig.kinds
     np.testing.assert_array_equal(back.material.shininess, material.shininess)
-    assert not list(tmp_path.glob(".*tmp")), "atomic write leaves no temporary file"
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")], "no temporary file left"
 
 
 def test_write_refuses_to_clobber(tmp_path, base_capture, sphere_trimesh, material, cameras, rendered):
@@ -191,6 +193,31 @@ def test_write_refuses_to_clobber(tmp_path, base_capture, sphere_trimesh, materi
     write_capture(target, overwrite=True, **kwargs)
     assert len(read_capture(target).views) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["capture", "stuff"], "no staging folder left"
+
+
+def test_written_capture_follows_the_umask(tmp_path, sphere_trimesh, truth_rig, material, cameras, rendered):
+    """Folders and files of a written capture get the user's umask (0o755 / 0o644 under umask 0o022), like
+    anything else the user writes; not the owner-only modes of mkdtemp / mkstemp."""
+    truth = cap.Truth(rig=truth_rig, material=material, noise=lf.NoiseModel(bit_depth=8, srgb=True))
+    previous = os.umask(0o022)
+    try:
+        root = write_capture(
+            tmp_path / "capture",
+            mesh=sphere_trimesh,
+            material=material,
+            cameras=cameras[:1],
+            images=[lf.sensor.linear_to_srgb_np(rendered[0])],
+            masks=[rendered[0].sum(axis=2) > 0],
+            rig_kinds=truth_rig.kinds,
+            truth=truth,
+        )
+    finally:
+        os.umask(previous)
+    paths = [root, *root.rglob("*")]
+    assert {p.name for p in paths} >= {"scene.json", "truth.json", "mesh.ply", "view_000.png", "masks"}
+    modes = {p.relative_to(tmp_path).as_posix(): stat.S_IMODE(p.stat().st_mode) for p in paths}
+    expected = {p.relative_to(tmp_path).as_posix(): 0o755 if p.is_dir() else 0o644 for p in paths}
+    assert modes == expected
 
 
 # --------------------------------------------------------------------------------------- transforms.json

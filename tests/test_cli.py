@@ -24,6 +24,9 @@ import pytest
 import lightfit
 from lightfit import capture as cap
 from lightfit import cli
+from lightfit.cli import common as cli_common
+from lightfit.cli import demo as cli_demo
+from lightfit.cli import fit as cli_fit
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "sphere_1light"
@@ -35,8 +38,8 @@ SIZE = 48
 
 def _python_m_lightfit(*args: str, cwd: Path = REPO, **kwargs):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "lightfit", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen([sys.executable, "-m", "lightfit", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 
 
 def _run(*args: str, cwd: Path = REPO, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -48,8 +51,8 @@ def _run(*args: str, cwd: Path = REPO, timeout: float = 240) -> subprocess.Compl
 @pytest.fixture(scope="module")
 def readme_command(tmp_path_factory):
     """The README's first command, started in the background as soon as the first test needs a capture (it
-    compiles in its own process while the in-process tests run); `test_readme_first_command_recovers_the_truth`
-    waits for it and checks the outcome."""
+    compiles in its own process while the in-process tests run);
+    `test_readme_first_command_recovers_the_truth` waits for it and checks the outcome."""
     out = tmp_path_factory.mktemp("readme") / "lightfit-out"
     process = _python_m_lightfit("fit", "examples/sphere_1light", "--out", str(out))
     yield process, out
@@ -64,7 +67,7 @@ def good(tmp_path_factory, readme_command) -> Path:
     identical to ``lightfit demo --size 48``'s capture, so the demo test reuses the compiled fit."""
     from data_synth import write_spec
 
-    return write_spec(cli.demo_spec(size=SIZE), tmp_path_factory.mktemp("captures") / "good")
+    return write_spec(cli_demo.demo_spec(size=SIZE), tmp_path_factory.mktemp("captures") / "good")
 
 
 def _copy(good: Path, where: Path, name: str = "capture") -> Path:
@@ -134,6 +137,27 @@ def _empty_mask(root: Path) -> None:
     _edit(root, _set(["images", 0, "mask"], "masks/view_000.png"))
 
 
+def _black_photo(root: Path) -> None:
+    _png(_image(root), np.zeros((SIZE, SIZE, 3), np.uint8))
+
+
+def _photo_below_the_noise_floor(root: Path) -> None:
+    """Codes 0-20 everywhere: linear <= 0.007, below 3 x read_sigma = 0.015 of the capture's noise model."""
+    _png(_image(root), np.random.default_rng(0).integers(0, 21, (SIZE, SIZE, 3), dtype=np.uint8))
+
+
+def _jpeg_photo(root: Path) -> None:
+    assert cv2.imwrite(str(root / "images" / "view_000.jpg"), cv2.imread(str(_image(root))))
+    _edit(root, _set(["images", 0, "file"], "images/view_000.jpg"))
+
+
+def _corrupt_truth(root: Path) -> None:
+    path = root / "truth.json"
+    truth = json.loads(path.read_text())
+    truth["rig"]["lights"][0]["direction"] = [0, 0, 0]
+    path.write_text(json.dumps(truth))
+
+
 def _two_identical_views(root: Path) -> None:
     shutil.copy(_image(root), root / "images" / "view_001.png")
     _edit(root, lambda s: s["images"].append(dict(s["images"][0], file="images/view_001.png")))
@@ -143,7 +167,8 @@ def _two_identical_views(root: Path) -> None:
 BAD_INPUTS = [
     ("missing folder", lambda r: shutil.rmtree(r), ["capture folder not found"]),
     ("missing scene.json", lambda r: (r / "scene.json").unlink(), ["scene.json", "file not found"]),
-    ("invalid json", lambda r: (r / "scene.json").write_text('{\n  "format_version": 1,\n  "mesh": mesh.ply\n}'),
+    ("invalid json",
+     lambda r: (r / "scene.json").write_text('{\n  "format_version": 1,\n  "mesh": mesh.ply\n}'),
      ["scene.json", "invalid JSON at line 3"]),
     ("unknown format_version", lambda r: _edit(r, _set(["format_version"], 7)),
      ["scene.json: format_version: unsupported format_version 7"]),
@@ -155,7 +180,8 @@ BAD_INPUTS = [
      ["scene.json: images[0].camera.K: expected a 3x3 array"]),
     ("missing mesh", lambda r: (r / "mesh.ply").unlink(), ["mesh.ply", "scene.json: mesh", "file not found"]),
     ("missing image", lambda r: _image(r).unlink(), ["view_000.png", "images[0].file", "file not found"]),
-    ("image unreadable", lambda r: _image(r).write_text("not a png"), ["view_000.png", "cannot decode the image"]),
+    ("image unreadable", lambda r: _image(r).write_text("not a png"),
+     ["view_000.png", "cannot decode the image"]),
     ("image truncated", _truncate, ["view_000.png", "cannot decode the image"]),
     ("image wrong size", lambda r: _png(_image(r), np.zeros((SIZE, SIZE + 8, 3), np.uint8)),
      ["view_000.png", "images[0].file", f"the image is {SIZE + 8}x{SIZE}"]),
@@ -170,7 +196,8 @@ BAD_INPUTS = [
      ["mesh.ply", "NaN or infinite"]),
     ("mesh face out of range", _mesh(_PLY.format(faces=1) + "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"),
      ["mesh.ply", "face indices"]),
-    ("mesh without faces", _mesh(_PLY.format(faces=0) + "0 0 0\n1 0 0\n0 1 0\n"), ["mesh.ply", "no triangle faces"]),
+    ("mesh without faces", _mesh(_PLY.format(faces=0) + "0 0 0\n1 0 0\n0 1 0\n"),
+     ["mesh.ply", "no triangle faces"]),
     ("camera sees nothing", lambda r: _edit(r, _set(["images", 0, "camera", "t"], [0, 0, -10])),
      ["scene.json: images[0].camera: the camera sees none of the mesh"]),
     ("mask covers nothing", _empty_mask, ["view_000.png", "images[0].mask", "the mask covers no pixels"]),
@@ -180,6 +207,13 @@ BAD_INPUTS = [
      ["scene.json: images[0].file: refusing path '../outside.png'"]),
     ("mesh path absolute", lambda r: _edit(r, _set(["mesh"], "/etc/passwd")),
      ["scene.json: mesh: refusing path '/etc/passwd'"]),
+    ("black photo", _black_photo,
+     ["view_000.png", "images[0].file", "no signal: 0 of", "above the noise floor"]),
+    ("photo below the noise floor", _photo_below_the_noise_floor,
+     ["view_000.png", "no signal: 0 of", "a fit needs at least 16"]),
+    ("jpeg photo", _jpeg_photo, ["view_000.jpg", "images[0].file", "a JPEG (lossy) image"]),
+    ("corrupt truth.json", _corrupt_truth,
+     ["truth.json: rig.lights[0].direction: expected a non-zero 3-vector"]),
 ]
 
 
@@ -237,7 +271,7 @@ def test_batch_with_every_bad_input_still_fits_the_good_ones(good, bad_captures,
             "--out", str(out), "--no-plots"]
     assert cli.main(argv) == 2
     captured = capsys.readouterr()
-    for case, _, expected in BAD_INPUTS:
+    for _, _, expected in BAD_INPUTS:
         _assert_clean_error(captured.err, expected)
     assert len(_error_lines(captured.err)) == len(BAD_INPUTS)
     for name in ("first", "second"):
@@ -250,13 +284,14 @@ def test_batch_with_every_bad_input_still_fits_the_good_ones(good, bad_captures,
 
 
 def test_bad_rig_option_is_a_usage_error(good, tmp_path, capsys):
-    for rig, message in [("spot:1", "--rig: unknown light kind 'spot'"), ("point:two", "the count in 'point:two'"),
+    for rig, message in [("spot:1", "--rig: unknown light kind 'spot'"),
+                         ("point:two", "the count in 'point:two'"),
                          ("directional:0", "must be a whole number >= 1"), ("", "expected kind:count")]:
         assert cli.main(["fit", str(good), "--out", str(tmp_path / "out"), "--rig", rig]) == 2
         _assert_clean_error(capsys.readouterr().err, [message])
     assert not (tmp_path / "out").exists()
-    assert cli.parse_rig("directional:1,point:2") == ("directional", "point", "point")
-    assert cli.parse_rig("area, directional") == ("area", "directional")
+    assert cli_common.parse_rig("directional:1,point:2") == ("directional", "point", "point")
+    assert cli_common.parse_rig("area, directional") == ("area", "directional")
 
 
 def test_rig_option_is_passed_to_the_fit(good, tmp_path, monkeypatch, capsys):
@@ -267,7 +302,8 @@ def test_rig_option_is_passed_to_the_fit(good, tmp_path, monkeypatch, capsys):
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(lightfit, "fit", spy)
-    argv = ["fit", str(good), "--out", str(tmp_path / "out"), "--rig", "directional:1,point:1", "--solver", "gn"]
+    argv = ["fit", str(good), "--out", str(tmp_path / "out"), "--rig", "directional:1,point:1",
+            "--solver", "gn"]
     assert cli.main(argv) == 1
     assert seen == {"kinds": ("directional", "point"), "per_image": False, "solver": "gn"}
     _assert_clean_error(capsys.readouterr().err, ["the fit failed: RuntimeError: stop here"])
@@ -284,6 +320,26 @@ def test_rig_option_is_passed_to_the_fit(good, tmp_path, monkeypatch, capsys):
 def test_usage_errors(argv, message, capsys):
     assert cli.main(argv) == 2
     _assert_clean_error(capsys.readouterr().err, [message])
+
+
+def test_unwritable_out_fails_before_fitting(good, tmp_path, monkeypatch, capsys):
+    """An --out that cannot be written is exit 2 with one line, before any capture is read or fitted."""
+    if os.geteuid() == 0:  # root writes through permissions: use a place nobody can create folders in
+        out = Path("/proc/lightfit-test-out")
+    else:
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o555)
+        out = locked / "out"
+
+    def must_not_fit(*args, **kwargs):
+        raise AssertionError("fitted before checking --out")
+
+    monkeypatch.setattr(lightfit, "fit", must_not_fit)
+    assert cli.main(["fit", str(good), "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    _assert_clean_error(captured.err, [f"--out {out}: cannot write in"])
+    assert len(_error_lines(captured.err)) == 1 and "fitted before" not in captured.err
 
 
 def test_out_that_is_a_file(good, tmp_path, capsys):
@@ -321,20 +377,20 @@ def test_interrupted_write_leaves_nothing_partial(good, tmp_path, monkeypatch, c
     """An interruption while the results are written leaves neither a partial folder nor a truncated
     result.json; an older complete result survives an interrupted --overwrite."""
     out = tmp_path / "out"
-    real = cli._write_result_folder
+    real = cli_fit.write_result_folder
 
     def interrupted(folder, *args, **kwargs):
         (folder / "result.json").write_text('{"trunc')
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "_write_result_folder", interrupted)
+    monkeypatch.setattr(cli_fit, "write_result_folder", interrupted)
     assert cli.main(["fit", str(good), "--out", str(out), "--no-plots"]) == 130
     assert not (out / "good").exists()
     _no_leftovers(out)
-    monkeypatch.setattr(cli, "_write_result_folder", real)
+    monkeypatch.setattr(cli_fit, "write_result_folder", real)
     assert cli.main(["fit", str(good), "--out", str(out), "--no-plots", "--quiet"]) == 0
     before = (out / "good" / "result.json").read_bytes()
-    monkeypatch.setattr(cli, "_write_result_folder", interrupted)
+    monkeypatch.setattr(cli_fit, "write_result_folder", interrupted)
     assert cli.main(["fit", str(good), "--out", str(out), "--no-plots", "--overwrite"]) == 130
     assert (out / "good" / "result.json").read_bytes() == before
     _no_leftovers(out)
@@ -367,7 +423,8 @@ def test_runtime_failure_and_non_convergence_exit_1(good, tmp_path, monkeypatch,
             raise FloatingPointError("solver exploded")
         result = real_fit(capture, **kwargs)
         if capture.root.name == "slow":
-            result = dataclasses.replace(result, success=False, status="stopped at max_steps without converging")
+            result = dataclasses.replace(result, success=False,
+                                         status="stopped at max_steps without converging")
         return result
 
     monkeypatch.setattr(lightfit, "fit", fake)
@@ -419,15 +476,19 @@ def test_default_out_and_plain_summary(good, tmp_path, monkeypatch, capsys):
     assert (tmp_path / "lightfit-out" / "good" / "result.json").is_file()
     assert "[[Fit Statistics]]" in captured.out and "summary:" in captured.out
     assert "\x1b[" not in captured.out  # no terminal control codes when stdout is not a terminal
-    summary = captured.out[captured.out.index("summary:"):]
-    assert "good" in summary and "converged" in summary and "±" in summary
+    summary = captured.out[captured.out.index("summary:"):].splitlines()
+    row = next(i for i, line in enumerate(summary) if line.startswith("good "))
+    assert "converged" in summary[row] and "±" in summary[row] and "ambient" not in summary[row]
+    # one line per light: the ambient term goes on a continuation line under its column, not joined by "; "
+    assert summary[row + 1].startswith(" ") and "ambient" in summary[row + 1]
+    assert summary[row + 1].index("ambient") == summary[1].index("direction")  # the header
 
 
 def test_precision_f64_is_enabled_for_the_command_only(good):
     import jax
 
     assert not jax.config.jax_enable_x64
-    with cli._precision("f64"):
+    with cli_common.precision("f64"):
         capture = cap.read_capture(good)
         assert capture.mesh.vertices.dtype == np.float64
     assert not jax.config.jax_enable_x64
@@ -448,26 +509,56 @@ def test_render_truth_matches_the_photo(good, tmp_path, capsys):
     assert np.mean(np.abs(rendered.astype(float) - photo)[foreground]) < 4.0
     assert cli.main(["render", str(good), "--out", str(out), "--truth"]) == 2
     _assert_clean_error(capsys.readouterr().err, ["view_000.png: exists; pass --overwrite"])
-    assert cli.main(["render", str(good), "--out", str(out), "--overwrite"]) == 2
+    assert cli.main(["render", str(good), "--out", str(out), "--initial", "--overwrite"]) == 2
     _assert_clean_error(capsys.readouterr().err, ["scene.json: rig.lights[0].init: missing"])
+
+
+def test_render_the_bundled_example_with_its_truth_or_a_result(tmp_path, capsys):
+    """``lightfit render DIR`` works on examples/sphere_1light (no initial guesses): by default with
+    truth.json, or with ``--result`` a fitted rig; the output says which."""
+    out = tmp_path / "render"
+    assert cli.main(["render", str(EXAMPLE), "--out", str(out)]) == 0
+    assert "with truth.json's rig and material" in capsys.readouterr().out
+    by_truth = cv2.imread(str(out / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    photo = cv2.imread(str(EXAMPLE / "images" / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    assert np.mean(np.abs(by_truth.astype(float) - photo)[by_truth.sum(axis=2) > 0]) < 4.0
+    truth = cap.read_truth(EXAMPLE)
+    darker = lightfit.LightRig([lightfit.DirectionalLight(truth.rig.lights[0].direction, 0.2)],
+                               truth.rig.ambient)
+    result = tmp_path / "result.json"
+    result.write_text(json.dumps({"rig": cap.rig_to_json(darker), "material": {"shininess": 32.0}}))
+    assert cli.main(["render", str(EXAMPLE), "--out", str(out), "--result", str(result), "--overwrite"]) == 0
+    assert f"with the fitted rig and material of {result}" in capsys.readouterr().out
+    by_result = cv2.imread(str(out / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    assert by_result.astype(float).mean() < by_truth.astype(float).mean() - 5
+    result.write_text(json.dumps({"rig": {"lights": [{"kind": "point", "position": [0, 0, 5]}]}}))
+    assert cli.main(["render", str(EXAMPLE), "--out", str(out), "--result", str(result), "--overwrite"]) == 2
+    _assert_clean_error(capsys.readouterr().err, [f"{result}: rig: the result has lights ('point',)"])
 
 
 def test_check(good, bad_captures, capsys):
     assert cli.main(["check", str(good)]) == 0
-    assert f"ok: {good}: 1 view {SIZE}x{SIZE}, sRGB 8-bit, rig: directional + ambient" in capsys.readouterr().out
+    expected = f"ok: {good}: 1 view {SIZE}x{SIZE}, sRGB 8-bit, rig: directional + ambient"
+    assert expected in capsys.readouterr().out
     bad = bad_captures["missing mesh"]
     assert cli.main(["check", str(good), str(bad)]) == 2
     captured = capsys.readouterr()
     assert captured.out.startswith("ok: ") and "mesh.ply" in captured.err
 
 
-def test_demo(tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path), "--size", str(SIZE), "--no-plots"]) == 0
+def test_demo(tmp_path, monkeypatch, capsys):
+    """Without --out the demo writes into a new temporary folder and says where it is (it is kept)."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    assert cli.main(["demo", "--size", str(SIZE), "--no-plots"]) == 0
     out = capsys.readouterr().out
+    (folder,) = [p for p in tmp_path.iterdir() if p.name.startswith("lightfit-demo-")]
+    assert f"demo folder: {folder} (a new temporary folder; it is kept" in out.splitlines()[0]
     assert "[[Fit Statistics]]" in out and "vs truth: direction error" in out
-    assert str(tmp_path / "results" / "demo_sphere" / "result.json") in out
-    assert json.loads((tmp_path / "results" / "demo_sphere" / "result.json").read_text())["success"]
-    assert cli.main(["demo", "--out", str(tmp_path), "--size", str(SIZE), "--no-plots"]) == 2  # no clobbering
+    assert str(folder / "results" / "demo_sphere" / "result.json") in out
+    assert json.loads((folder / "results" / "demo_sphere" / "result.json").read_text())["success"]
+    assert cli.main(["demo", "--out", str(folder), "--size", str(SIZE), "--no-plots"]) == 2  # no clobbering
 
 
 def test_version_and_help(capsys):
@@ -524,12 +615,13 @@ def test_readme_first_command_recovers_the_truth(readme_command):
 
 
 def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsys):
-    """--batch: the good captures are solved as one vmapped group and agree with separate fits (to a tenth of a
-    standard error); a bad capture among them is still reported on its own line (exit 2)."""
+    """--batch: the good captures are solved as one vmapped group and agree with separate fits (to a tenth of
+    a standard error); a bad capture among them is still reported on its own line (exit 2)."""
     first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
-    bad = bad_captures["missing-mesh"] if "missing-mesh" in bad_captures else next(iter(bad_captures.values()))
+    bad = bad_captures["missing mesh"]
     out = tmp_path / "out"
-    assert cli.main(["fit", str(first), str(bad), str(second), "--batch", "--out", str(out), "--no-plots"]) == 2
+    argv = ["fit", str(first), str(bad), str(second), "--batch", "--out", str(out), "--no-plots"]
+    assert cli.main(argv) == 2
     assert len(_error_lines(capsys.readouterr().err)) == 1
     separate = tmp_path / "separate"
     assert cli.main(["fit", str(first), "--out", str(separate), "--no-plots"]) == 0
