@@ -345,7 +345,7 @@ def merge(paths: list[Path], out: Path, tag: str | None) -> int:
         machine["lightfit_commit"] = os.environ["LIGHTFIT_COMMIT"]
     machine["merged_from"] = "; ".join(
         f"{path.name} ({m.get('device')}, {m.get('date')}, lightfit {m.get('lightfit_commit')})"
-        for path, m in zip(paths, machines)
+        for path, m in zip(paths, machines, strict=True)
     )
     write_results(rows, out, tag or paths[-1].stem.removeprefix("accuracy_vs_time_"), machine)
     return 0
@@ -396,8 +396,10 @@ def frontier_text(subset: list[dict]) -> str:
     front = [runs[i] for i in pareto_front(points)]
 
     def label(r):
-        return (f"{r['knob']}={r['value']} ({C.fmt(_number(r, 'full_s'))} s, {C.fmt(_number(r, 'dir_err_deg'))} "
-                f"deg, err/CRB {C.fmt(_number(r, 'err_over_crb'))})")
+        return (
+            f"{r['knob']}={r['value']} ({C.fmt(_number(r, 'full_s'))} s, {C.fmt(_number(r, 'dir_err_deg'))} "
+            f"deg, err/CRB {C.fmt(_number(r, 'err_over_crb'))})"
+        )
 
     text = "Pareto frontier, direction error vs full-fit time: " + "; ".join(label(r) for r in front) + "."
     base = next((r for r in runs if r["knob"] == "baseline"), None)
@@ -407,9 +409,11 @@ def frontier_text(subset: list[dict]) -> str:
         if same_data:
             cheapest = min(same_data, key=lambda r: _number(r, "full_s"))
             solve = min(same_data, key=lambda r: _number(r, "solve_s"))
-            text += (f" Cheapest at the bound (err/CRB <= {CRB_LEVEL}) on the baseline's {base.get('pixels')} "
-                     f"pixels: full fit {label(cheapest)}; solve alone {solve['knob']}={solve['value']} "
-                     f"({C.fmt(_number(solve, 'solve_s'))} s).")
+            text += (
+                f" Cheapest at the bound (err/CRB <= {CRB_LEVEL}) on the baseline's {base.get('pixels')} "
+                f"pixels: full fit {label(cheapest)}; solve alone {solve['knob']}={solve['value']} "
+                f"({C.fmt(_number(solve, 'solve_s'))} s)."
+            )
     return text
 
 

@@ -22,7 +22,9 @@ from pathlib import Path
 
 if "--devices" in sys.argv:  # must precede the jax import: forced host devices for sharding on a CPU
     count = sys.argv[sys.argv.index("--devices") + 1]
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
+    os.environ["XLA_FLAGS"] = (
+        f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
+    )
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -56,7 +58,9 @@ def members(count: int, seed: int = 0, bucket: int | None = 1024):
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=SIZE, height=SIZE, fov_y_degrees=45)
     effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
     blank = lf.Observation(camera, np.zeros((SIZE, SIZE, 3), np.float32))
-    base, _ = lf.build_problem(mesh, MATERIAL, [blank], effects, lf.Sensor(), lf.NoiseModel(0.0, 0.01, 32, False))
+    base, _ = lf.build_problem(
+        mesh, MATERIAL, [blank], effects, lf.Sensor(), lf.NoiseModel(0.0, 0.01, 32, False)
+    )
     pixels = base.num_pixels
     if bucket:
         base = pad_pixels(base, -(-pixels // bucket) * bucket)
@@ -74,7 +78,9 @@ def members(count: int, seed: int = 0, bucket: int | None = 1024):
         truth = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
         observed = jnp.clip(model_values(base, truth, MATERIAL) + noise_draw, 0.0, 1.0)
         guess = lf.LightRig([lf.DirectionalLight(start, intensity)], lf.AmbientLight(ambient))
-        return base.with_observed(observed), Parameterization.anchored(guess, MATERIAL, free, base.length_scale)
+        return base.with_observed(observed), Parameterization.anchored(
+            guess, MATERIAL, free, base.length_scale
+        )
 
     problems, anchors = jax.jit(jax.vmap(one))(directions, noise, starts, intensity_start, ambient_start)
     return problems, anchors, pixels
@@ -105,13 +111,17 @@ def time_batch(problems, anchors, options, repeats: int):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--sizes", type=str, default=None)
     parser.add_argument("--devices", type=int, default=None, help="forced host device count (CPU)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--max-steps", type=int, default=30, help="step cap: a vmapped loop runs to its slowest member")
+    parser.add_argument(
+        "--max-steps", type=int, default=30, help="step cap: a vmapped loop runs to its slowest member"
+    )
     args = parser.parse_args(argv)
     gpu = jax.devices()[0].platform == "gpu"
     if args.sizes:
@@ -126,8 +136,9 @@ def main(argv=None) -> int:
     rows = []
     problems_all, anchors_all, pixels = members(max(sizes))
     for size in sizes:
-        compile_s, steady_s, steps, status, member_bytes = time_batch(take(problems_all, size),
-                                                                       take(anchors_all, size), options, args.repeats)
+        compile_s, steady_s, steps, status, member_bytes = time_batch(
+            take(problems_all, size), take(anchors_all, size), options, args.repeats
+        )
         rows.append({"batch": size, "devices": machine["devices"], "pixels": pixels,
                      "compile_s": compile_s, "steady_s": steady_s, "fits_per_s": size / steady_s,
                      "steps_median": float(np.median(steps)), "steps_max": int(steps.max()),
@@ -146,16 +157,34 @@ def main(argv=None) -> int:
                  "bytes_per_member": member_bytes, "padding": "none"})
     print(f"no padding, batch {size}: steady {steady_s * 1e3:.2f} ms, {size / steady_s:.1f} fits/s")
     bucketed = [r for r in rows if r["padding"] == "bucket-1024" and r["batch"] > 1]
-    law = power_law([r["batch"] for r in bucketed], [r["steady_s"] for r in bucketed]) if len(bucketed) > 1 else {}
+    law = (
+        power_law([r["batch"] for r in bucketed], [r["steady_s"] for r in bucketed])
+        if len(bucketed) > 1
+        else {}
+    )
     suffix = f"_{machine['devices']}dev" if machine["devices"] > 1 else ""
     csv_path = write_csv(output_path(args.out, "batch" + suffix, ".csv"), rows, machine)
-    table = markdown_table(rows, [("batch", "batch"), ("devices", "devices"), ("padding", "padding"),
-                                  ("compile_s", "compile s"), ("steady_s", "steady s"), ("fits_per_s", "fits/s"),
-                                  ("steps_median", "steps (median)"), ("steps_max", "steps (max)"),
-                                  ("converged", "converged"), ("bytes_per_member", "bytes/member")])
-    setup = (f"{pixels} foreground pixels per 64x64 member, one directional light + ambient + shininess "
-             f"(9 parameters), LM (normal equations + Cholesky), float32, max {args.max_steps} steps, from a perturbed truth. "
-             "Padding `bucket-1024`: pixel axis padded to a multiple of 1024 (what `fit_batch` does); `none`: exact.")
+    table = markdown_table(
+        rows,
+        [
+            ("batch", "batch"),
+            ("devices", "devices"),
+            ("padding", "padding"),
+            ("compile_s", "compile s"),
+            ("steady_s", "steady s"),
+            ("fits_per_s", "fits/s"),
+            ("steps_median", "steps (median)"),
+            ("steps_max", "steps (max)"),
+            ("converged", "converged"),
+            ("bytes_per_member", "bytes/member"),
+        ],
+    )
+    setup = (
+        f"{pixels} foreground pixels per 64x64 member, one directional light + ambient + shininess "
+        f"(9 parameters), LM (normal equations + Cholesky), float32, max {args.max_steps} steps, "
+        "from a perturbed truth. Padding `bucket-1024`: pixel axis padded to a multiple of 1024 "
+        "(what `fit_batch` does); `none`: exact."
+    )
     exponent = f"steady-state time ~ batch^{law.get('exponent', float('nan')):.3f} (bucketed rows, batch > 1)"
     md = write_markdown(output_path(args.out, "batch" + suffix, ".md"), "Batch fitting throughput", machine,
                         [("Setup", setup), ("Results", table), ("Scaling", exponent)])

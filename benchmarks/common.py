@@ -425,7 +425,8 @@ class Capture:
                            jnp.asarray(INITIAL_SHININESS, self.material.kd.dtype))
 
     def observations(self) -> list:
-        return [lightfit.Observation(camera, pixels) for camera, pixels in zip(self.cameras, self.pixels)]
+        return [lightfit.Observation(camera, pixels)
+                for camera, pixels in zip(self.cameras, self.pixels, strict=True)]
 
     @property
     def center(self) -> np.ndarray:
@@ -512,11 +513,11 @@ def icosphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
         def midpoint(a, b):
             key = (min(a, b), max(a, b))
-            if key not in cache:
+            if key not in cache:  # noqa: B023 - called in this iteration
                 m = vertices[a] + vertices[b]
                 vertices.append(m / np.linalg.norm(m))
-                cache[key] = len(vertices) - 1
-            return cache[key]
+                cache[key] = len(vertices) - 1  # noqa: B023 - called in this iteration
+            return cache[key]  # noqa: B023 - called in this iteration
 
         new_faces = []
         for a, b, c in faces:
@@ -827,7 +828,7 @@ def accuracy(rig: LightRig, material: Material, truth: LightRig, true_material: 
     """
     out: dict[str, float] = {}
     angles, intensity, position = [], [], []
-    for fitted, true in zip(rig.lights, truth.lights):
+    for fitted, true in zip(rig.lights, truth.lights, strict=True):
         angles.append(_angle_deg(_toward(fitted, center), _toward(true, center)))
         ti = np.asarray(true.intensity, np.float64)
         intensity.append(
@@ -853,11 +854,11 @@ def accuracy(rig: LightRig, material: Material, truth: LightRig, true_material: 
 
 
 def _crb_ratios(rig, material, truth, true_material, center, crb) -> dict[str, float]:
-    std = dict(zip(crb.names, np.asarray(crb.std, np.float64)))
+    std = dict(zip(crb.names, np.asarray(crb.std, np.float64), strict=True))
     z: list[float] = []
     dir_z: list[float] = []
     channels = ("r", "g", "b")
-    for i, (fitted, true) in enumerate(zip(rig.lights, truth.lights)):
+    for i, (fitted, true) in enumerate(zip(rig.lights, truth.lights, strict=True)):
         prefix = f"lights[{i}]"
         if isinstance(true, DirectionalLight):
             bound = crb.direction_std_deg[i]

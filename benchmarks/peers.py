@@ -156,7 +156,7 @@ class NumpyModel:
         """Local parameters of a rig/material (the inverse of `unpack`, directions projected on the
         tangent plane)."""
         x = []
-        for (kind, geometry, basis, intensity, _), light in zip(self.lights0, rig.lights):
+        for (kind, geometry, basis, intensity, _), light in zip(self.lights0, rig.lights, strict=True):
             if kind == "directional":
                 d = np.asarray(light.direction, np.float64)
                 d = d / np.linalg.norm(d)
@@ -313,16 +313,16 @@ def fit_peers(args, parts, machine) -> list[dict]:
 
         def record(method, x_or_rig, time_s, **extra):
             rig, material = x_or_rig if isinstance(x_or_rig, tuple) else (None, None)
-            x = model.x_of(rig, material) if rig is not None else x_or_rig
-            row = {"capture": name, "source": capture.source, "pixels": problem.num_pixels, "method": method,
-                   "time_s": time_s, "final_cost": model.cost(x), **extra}
+            x = model.x_of(rig, material) if rig is not None else x_or_rig  # noqa: B023 - called in this iteration
+            row = {"capture": name, "source": capture.source, "pixels": problem.num_pixels, "method": method,  # noqa: B023 - called in this iteration
+                   "time_s": time_s, "final_cost": model.cost(x), **extra}  # noqa: B023 - called in this iteration
             row["_x"] = x
             rows.append(row)
             return row
 
         # lightfit LM, one start (compile first, then steady-state)
         anchors = C.stack([param])
-        timing, out = C.time_call(lambda: solve_batch(problem, anchors, options), args.repeats)
+        timing, out = C.time_call(lambda: solve_batch(problem, anchors, options), args.repeats)  # noqa: B023 - called in this iteration
         rig, material, status, _, steps = C.best_solution(out)
         lm_row = record(
             "lightfit-lm",
@@ -410,7 +410,7 @@ def fit_peers(args, parts, machine) -> list[dict]:
 
 def _rig_from(lights, ambient, template: LightRig) -> LightRig:
     out = []
-    for (kind, geometry, intensity, _), light in zip(lights, template.lights):
+    for (kind, geometry, intensity, _), light in zip(lights, template.lights, strict=True):
         if kind == "directional":
             out.append(DirectionalLight(direction=geometry, intensity=intensity))
         else:
@@ -603,10 +603,10 @@ def opengl_peer(args, machine) -> tuple[list[dict], str]:
             try:
                 renderer.set_camera(camera, near, far)
                 gl_draw, _ = C.time_call(renderer.draw, args.repeats)
-                gl_frame, image = C.time_call(lambda: (renderer.draw(), renderer.read())[1], args.repeats)
-                raster, gbuffer = C.time_call(lambda: lightfit.rasterize(base.mesh, camera), args.repeats)
+                gl_frame, image = C.time_call(lambda: (renderer.draw(), renderer.read())[1], args.repeats)  # noqa: B023 - called in this iteration
+                raster, gbuffer = C.time_call(lambda: lightfit.rasterize(base.mesh, camera), args.repeats)  # noqa: B023 - called in this iteration
                 shade, ours = C.time_call(
-                    lambda: lightfit.render_gbuffer(gbuffer, base.rig, base.material, linear, effects),
+                    lambda: lightfit.render_gbuffer(gbuffer, base.rig, base.material, linear, effects),  # noqa: B023 - called in this iteration
                     args.repeats,
                 )
             except Exception as error:
@@ -662,9 +662,12 @@ def parse(argv=None):
         "--quick", action="store_true", help="dir1 at 64^2, two learning rates, small renders"
     )
     parser.add_argument("--out", type=Path, default=C.DEFAULT_OUT)
-    parser.add_argument("--only", default=",".join(PARTS),
-                        help=f"comma list of parts: {','.join(PARTS)}; 'report' (with --append) only rebuilds "
-                        "the Markdown from the CSVs")
+    parser.add_argument(
+        "--only",
+        default=",".join(PARTS),
+        help=f"comma list of parts: {','.join(PARTS)}; 'report' (with --append) only rebuilds "
+        "the Markdown from the CSVs",
+    )
     parser.add_argument("--captures", default=None, help="fitting captures (default dir1,dir_point)")
     parser.add_argument("--size", type=int, default=None, help="fitting resolution (default 128; GPU 512)")
     parser.add_argument("--lrs", default=None, help="Adam learning rates (default 1e-3,3e-3,1e-2,3e-2,1e-1)")

@@ -119,7 +119,7 @@ def part_pixels(args, s) -> list[dict]:
         guarded(
             rows,
             {"part": "pixels", "source": capture.source, "size": capture.size, "pixel_fraction": fraction},
-            lambda: solve_from_perturbed(capture, problem, free, args.repeats),
+            lambda: solve_from_perturbed(capture, problem, free, args.repeats),  # noqa: B023 - called in this iteration
         )
     return rows
 
@@ -309,7 +309,7 @@ def plot(rows, laws, path: Path, machine: dict):
     if not panels:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(max(5.0 * len(panels), 8.0), 4.4), squeeze=False)
-    for ax, (part, x_key, xlabel) in zip(axes[0], panels):
+    for ax, (part, x_key, xlabel) in zip(axes[0], panels, strict=True):
         mine = [r for r in ok if r["part"] == part]
         x = np.array([r[x_key] for r in mine], float)
         for y_key, label in (

@@ -2,7 +2,8 @@
 
 Scenes from trimesh (`scenes`), camera and light rigs (`rigs`), camera noise (`noise`), rendering through
 lightfit's forward model and writing capture folders (`writer`), the fixed named suite (`suite`) and the
-``data-synth`` command (`cli`). The capture-folder format itself lives in `lightfit.capture`; see "The capture folder" in README.md.
+``data-synth`` command (`cli`). The capture-folder format itself lives in `lightfit.capture`; see "The capture
+folder" in README.md.
 """
 
 from data_synth.noise import SHOT_GAIN_FACTOR, add_sensor_noise, apply_noise, decode, encode, noise_model

@@ -35,10 +35,11 @@ from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 __version__ = "0.1.0"
 
 __all__ = [
-    "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects", "FitOptions",
-    "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material", "Mesh", "NoiseModel",
-    "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor", "Surface", "area_light_axes",
-    "area_light_samples", "build_problem", "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
+    "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects",
+    "FitOptions", "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material",
+    "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor",
+    "Surface", "area_light_axes", "area_light_samples", "build_problem", "concatenate_gbuffers",
+    "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
     "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "rasterize", "render", "render_gbuffer",
     "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_surface", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",

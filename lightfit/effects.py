@@ -39,7 +39,8 @@ class Effects:
         specular_model: ``"phong"`` (``(R.V)^n``, the default) or ``"blinn"`` (``(N.H)^n``).
         shading: ``"pixel"`` (Phong shading, the default) or ``"vertex"`` (Gouraud: light the vertices,
             interpolate the color).
-        albedo: where the per-point albedo multiplier comes from (``"constant"``, ``"vertex"``, ``"texture"``).
+        albedo: where the per-point albedo multiplier comes from (``"constant"``, ``"vertex"``,
+            ``"texture"``).
     """
 
     light_kinds: tuple[str, ...] = ()
@@ -55,7 +56,9 @@ class Effects:
                 raise InvalidSceneError(f"effects.light_kinds: unknown light kind {kind!r}; "
                                         f"expected one of {sorted(LIGHT_KINDS)}")
         if self.specular_model not in ("phong", "blinn"):
-            raise InvalidSceneError(f"effects.specular_model: expected 'phong' or 'blinn', got {self.specular_model!r}")
+            raise InvalidSceneError(
+                f"effects.specular_model: expected 'phong' or 'blinn', got {self.specular_model!r}"
+            )
         if self.shading not in ("pixel", "vertex"):
             raise InvalidSceneError(f"effects.shading: expected 'pixel' or 'vertex', got {self.shading!r}")
         if self.albedo not in ("constant", "vertex", "texture"):

@@ -139,7 +139,8 @@ def _clipped_screen_bounds(tri_cam: np.ndarray, K: np.ndarray, near: float):
 def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool, tile_size: int,
                    triangles_per_item: int):
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
-    triangle table ``(F, 10)``: the three edge-plane normals ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``."""
+    triangle table ``(F, 10)``: the three edge-plane normals ``v1 x v2, v2 x v0, v0 x v1`` and
+    ``v0.(v1 x v2)``."""
     K = np.asarray(camera.K, dtype=np.float64)
     R = np.asarray(camera.R, dtype=np.float64)
     t = np.asarray(camera.t, dtype=np.float64)

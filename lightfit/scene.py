@@ -54,7 +54,8 @@ class Mesh(eqx.Module):
         faces: ``(F, 3)`` vertex indices, counter-clockwise seen from outside (trimesh's winding).
         vertex_normals: ``(V, 3)`` unit normals, pointing outward.
         vertex_colors: ``(V, 3)`` linear RGB albedo multipliers in ``[0, 1]``, or ``None``.
-        uvs: ``(V, 2)`` texture coordinates in ``[0, 1]`` (v = 0 at the bottom of the texture image), or ``None``.
+        uvs: ``(V, 2)`` texture coordinates in ``[0, 1]`` (v = 0 at the bottom of the texture image),
+            or ``None``.
         texture: ``(Ht, Wt, 3)`` linear RGB albedo image (row 0 at the top), or ``None``; needs ``uvs``.
     """
 
@@ -79,7 +80,9 @@ class Mesh(eqx.Module):
         if (self.texture is None) != (self.uvs is None):
             raise InvalidSceneError("mesh.texture and mesh.uvs must be given together")
         if self.uvs is not None and self.uvs.shape != (self.vertices.shape[0], 2):
-            raise InvalidSceneError(f"mesh.uvs: expected shape ({self.vertices.shape[0]}, 2), got {self.uvs.shape}")
+            raise InvalidSceneError(
+                f"mesh.uvs: expected shape ({self.vertices.shape[0]}, 2), got {self.uvs.shape}"
+            )
         if self.texture is not None and (self.texture.ndim != 3 or self.texture.shape[2] != 3):
             raise InvalidSceneError(f"mesh.texture: expected shape (Ht, Wt, 3), got {self.texture.shape}")
 
@@ -113,7 +116,9 @@ class Mesh(eqx.Module):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces)
         if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-            raise InvalidSceneError(f"{name}: vertices must have shape (V, 3) with V > 0, got {vertices.shape}")
+            raise InvalidSceneError(
+                f"{name}: vertices must have shape (V, 3) with V > 0, got {vertices.shape}"
+            )
         if not np.all(np.isfinite(vertices)):
             bad = int(np.count_nonzero(~np.isfinite(vertices).all(axis=1)))
             raise InvalidSceneError(f"{name}: {bad} vertices are NaN or infinite")
@@ -123,7 +128,9 @@ class Mesh(eqx.Module):
             raise InvalidSceneError(f"{name}: face indices must be integers, got {faces.dtype}")
         if faces.min() < 0 or faces.max() >= len(vertices):
             raise InvalidSceneError(
-                f"{name}: face indices must lie in [0, {len(vertices) - 1}], found [{faces.min()}, {faces.max()}]")
+                f"{name}: face indices must lie in [0, {len(vertices) - 1}], "
+                f"found [{faces.min()}, {faces.max()}]"
+            )
         if vertex_normals is None:
             vertex_normals = area_weighted_vertex_normals(vertices, faces)
         vertex_normals = np.asarray(vertex_normals, dtype=np.float64)
@@ -143,7 +150,9 @@ class Mesh(eqx.Module):
             if uvs.shape != (len(vertices), 2) or not np.all(np.isfinite(uvs)):
                 raise InvalidSceneError(f"{name}: UVs must be finite with shape ({len(vertices)}, 2)")
             if texture.ndim != 3 or texture.shape[2] != 3 or not np.all(np.isfinite(texture)):
-                raise InvalidSceneError(f"{name}: texture must be a finite (H, W, 3) image, got {texture.shape}")
+                raise InvalidSceneError(
+                    f"{name}: texture must be a finite (H, W, 3) image, got {texture.shape}"
+                )
         as_float = _float_array
         return cls(
             vertices=as_float(vertices),
@@ -202,8 +211,8 @@ class Camera(eqx.Module):
     """OpenCV pinhole camera.
 
     Attributes:
-        K: ``(3, 3)`` intrinsics in pixels, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``; pixel centers at integer
-            ``(u, v)``, so the image center of a ``W x H`` image is ``((W - 1) / 2, (H - 1) / 2)``.
+        K: ``(3, 3)`` intrinsics in pixels, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``; pixel centers at
+            integer ``(u, v)``, so the image center of a ``W x H`` image is ``((W - 1) / 2, (H - 1) / 2)``.
         R: ``(3, 3)`` world-to-camera rotation.
         t: ``(3,)`` world-to-camera translation: ``x_cam = R @ x_world + t``.
         width: image width in pixels (static).
@@ -219,10 +228,14 @@ class Camera(eqx.Module):
     def __check_init__(self):
         if self.K.shape[-2:] != (3, 3) or self.R.shape[-2:] != (3, 3) or self.t.shape[-1:] != (3,):
             raise InvalidSceneError(
-                f"camera: expected K (3, 3), R (3, 3), t (3,), got {self.K.shape}, {self.R.shape}, {self.t.shape}")
+                f"camera: expected K (3, 3), R (3, 3), t (3,), "
+                f"got {self.K.shape}, {self.R.shape}, {self.t.shape}"
+            )
         if not (isinstance(self.width, int) and isinstance(self.height, int) and self.width > 0
                 and self.height > 0):
-            raise InvalidSceneError(f"camera: width and height must be positive ints, got {self.width}x{self.height}")
+            raise InvalidSceneError(
+                f"camera: width and height must be positive ints, got {self.width}x{self.height}"
+            )
 
     @property
     def center(self) -> Float[Array, "3"]:
@@ -303,7 +316,9 @@ class Material(eqx.Module):
 
 
 class AmbientLight(eqx.Module):
-    """Uniform ambient light; contributes ``ka * intensity`` everywhere. ``intensity``: ``(3,)`` linear RGB."""
+    """Uniform ambient light; contributes ``ka * intensity`` everywhere.
+
+    ``intensity``: ``(3,)`` linear RGB."""
 
     intensity: Float[Array, "3"] = eqx.field(converter=_rgb, default=0.0)
 
@@ -364,7 +379,9 @@ class AreaLight(eqx.Module):
 
     def __check_init__(self):
         if not isinstance(self.samples_per_side, int) or self.samples_per_side < 1:
-            raise InvalidSceneError(f"area light: samples_per_side must be a positive int, got {self.samples_per_side}")
+            raise InvalidSceneError(
+                f"area light: samples_per_side must be a positive int, got {self.samples_per_side}"
+            )
 
 
 Light = Union[DirectionalLight, PointLight, AreaLight]
@@ -373,16 +390,20 @@ LIGHT_KINDS: dict[str, type] = {"directional": DirectionalLight, "point": PointL
 
 def area_light_axes(normal: Float[ArrayLike, "3"]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """The rectangle's in-plane unit axes ``(u, v)`` for an area light with this ``normal``: ``u`` is
-    horizontal (perpendicular to world ``y``) unless the normal is nearly vertical, then perpendicular to ``x``.
+    horizontal (perpendicular to world ``y``) unless the normal is nearly vertical, then perpendicular to
+    ``x``.
     A zero ``normal`` gives zero axes (finite values and gradients, like `safe_normalize`)."""
     n = safe_normalize(jnp.asarray(normal))
-    helper = jnp.where(jnp.abs(n[1]) > 0.9, jnp.array([1.0, 0.0, 0.0], n.dtype), jnp.array([0.0, 1.0, 0.0], n.dtype))
+    helper = jnp.where(
+        jnp.abs(n[1]) > 0.9, jnp.array([1.0, 0.0, 0.0], n.dtype), jnp.array([0.0, 1.0, 0.0], n.dtype)
+    )
     u = safe_normalize(jnp.cross(helper, n))
     return u, jnp.cross(n, u)
 
 
 class LightRig(eqx.Module):
-    """All the light in a scene: one ambient term and any number of directional, point and area lights, summed.
+    """All the light in a scene: one ambient term and any number of directional, point and area lights,
+    summed.
 
     The kinds and their order are the rig's static structure; their parameters are arrays. This is what a fit
     recovers.
