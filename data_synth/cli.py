@@ -7,9 +7,11 @@
     data-synth suite --out DIR [--tier easy] [--only NAME] [--overwrite]
     data-synth suite --list
 
-``--noise LEVEL`` is the read-noise sigma as a fraction of full scale; the shot-noise gain is
-``10 * LEVEL**2`` (shot noise equals read noise at 10% of full scale). Bad arguments exit with status 2 and a
-one-line message.
+``--lights N`` without ``--kinds`` draws each light's kind at random (uniformly from directional, point and
+area, from ``--seed``); the kinds are printed with the folder. ``--noise LEVEL`` is the read-noise sigma as
+a fraction of full scale; the shot-noise gain is ``10 * LEVEL**2`` (shot noise equals read noise at 10% of
+full scale). Bad arguments exit with status 2 and a one-line message; Ctrl-C exits with status 130 and one
+line (a capture being written is not left behind).
 """
 
 from __future__ import annotations
@@ -68,9 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="one of: " + ", ".join(SCENES))
     make.add_argument("--out", required=True, type=Path, help="capture folder to create")
     make.add_argument("--lights", type=_positive_int, default=None,
-                      help="number of random lights, 1-4 (default: random, or the number of --kinds)")
+                      help="number of random lights, 1-4 (default: random 1-4, or the number of --kinds); "
+                           "without --kinds each light's kind is drawn at random (uniformly from "
+                           "directional, point, area, by --seed) and printed")
     make.add_argument("--kinds", type=_kinds, default=None,
-                      help="light kinds in order, e.g. directional,point")
+                      help="light kinds in order, e.g. directional,point (default: random, see --lights)")
     make.add_argument("--noise", type=_nonnegative_float, default=0.005,
                       help="read-noise sigma as a fraction of full scale; shot gain = 10 * noise^2 "
                            "(default 0.005)")
@@ -197,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:  # CaptureError and bad values: the message says what is wrong
         print(f"data-synth: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("data-synth: error: interrupted (no partial capture folder was left behind)", file=sys.stderr)
+        return 130
     except OSError as error:
         print(f"data-synth: error: {error}", file=sys.stderr)
         return 1

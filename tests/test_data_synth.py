@@ -334,3 +334,26 @@ def test_cli_suite_list(capsys):
     assert main(["suite", "--list", "--tier", "hard"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == len(ds.select(tiers=["hard"])) and all(line.startswith("hard_") for line in lines)
+
+
+def test_cli_ctrl_c_is_one_line_exit_130_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while a capture is written: exit 130, one line, no traceback, no partial folder (like
+    lightfit)."""
+    from lightfit.capture import writer
+
+    def interrupted(root, **kwargs):
+        (root / "scene.json").write_text("{")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(writer, "_write_capture_files", interrupted)
+    assert main(["make", "--scene", "sphere", "--out", str(tmp_path / "c"), "--size", str(SMALL)]) == 130
+    err = capsys.readouterr().err
+    assert err == "data-synth: error: interrupted (no partial capture folder was left behind)\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_help_documents_random_kinds(capsys):
+    with pytest.raises(SystemExit):
+        main(["make", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "without --kinds each light's kind is drawn at random" in text
