@@ -351,7 +351,23 @@ def test_out_that_is_a_file(good, tmp_path, capsys):
 # -------------------------------------------------------------------------------------- outputs, batches
 
 
-def test_existing_output_is_kept_without_overwrite(good, tmp_path, capsys):
+@pytest.fixture
+def fit_each_capture_once(monkeypatch):
+    """``lightfit.fit`` that fits a capture folder once and hands back the same result on later calls with the
+    same arguments: for tests about what the command writes, not about fitting (saves the repeated solves)."""
+    real, results = lightfit.fit, {}
+
+    def fit(capture, *, kinds=None, options=None, per_image=False):
+        key = (str(capture.root), kinds, repr(options), per_image)
+        if key not in results:
+            results[key] = real(capture, kinds=kinds, options=options, per_image=per_image)
+        return results[key]
+
+    monkeypatch.setattr(lightfit, "fit", fit)
+    return results
+
+
+def test_existing_output_is_kept_without_overwrite(good, tmp_path, capsys, fit_each_capture_once):
     out = tmp_path / "out"
     first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
     assert cli.main(["fit", str(first), "--out", str(out), "--no-plots", "--quiet"]) == 0
@@ -373,7 +389,7 @@ def test_existing_output_is_kept_without_overwrite(good, tmp_path, capsys):
     assert (out / "third" / "precious.txt").read_text() == "keep me"
 
 
-def test_interrupted_write_leaves_nothing_partial(good, tmp_path, monkeypatch, capsys):
+def test_interrupted_write_leaves_nothing_partial(good, tmp_path, monkeypatch, capsys, fit_each_capture_once):
     """An interruption while the results are written leaves neither a partial folder nor a truncated
     result.json; an older complete result survives an interrupted --overwrite."""
     out = tmp_path / "out"
@@ -404,6 +420,10 @@ def test_a_failing_figure_does_not_lose_the_fit(good, tmp_path, monkeypatch, cap
         raise RuntimeError("no canvas")
 
     monkeypatch.setattr(plots, "view_panels", broken)
+    # The claim is about the figures: fit without the cost history that --plots records (no extra compile).
+    options = cli_fit.FitSettings.options
+    monkeypatch.setattr(cli_fit.FitSettings, "options",
+                        lambda self: dataclasses.replace(options(self), record_history=False))
     out = tmp_path / "out"
     assert cli.main(["fit", str(good), "--out", str(out), "--no-plots", "--plots", "--quiet"]) == 0
     data = _result(out, "good")

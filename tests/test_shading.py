@@ -337,8 +337,7 @@ def test_gradients_match_central_differences(rig_name, model, shading, sphere64,
 
 # Hard points. One surface point at the origin with N = +z, seen along V, lit by a rig of fixed structure
 # (ambient, directional, point, area); a case changes only *values* (view, light parameters, shininess), so
-# all
-# cases share one compiled program per specular model and precision. Angles are measured from N.
+# all cases share one compiled program per specular model and precision. Angles are measured from N.
 def _unit_at(degrees, azimuth=0.0):
     a, b = np.deg2rad(degrees), np.deg2rad(azimuth)
     return np.array([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)])
