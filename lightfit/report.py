@@ -297,7 +297,7 @@ def result_to_json(result: FitResult, *, extra: dict | None = None) -> dict:
     constrained; a direction's two tilt entries have ``"value": null`` and ``"unit": "deg"``: they are local
     coordinates around the fitted direction, which ``lights`` gives) and the cost ``history`` when recorded.
     """
-    from lightfit.capture import rig_to_json  # the capture format owns light serialization
+    from lightfit.capture.serialize import rig_to_json  # the capture format owns light serialization
 
     parameters = {}
     for name, value, std, ok in zip(result.names, result.values, result.std, result.constrained, strict=True):
