@@ -14,6 +14,7 @@ it for that test only and restores it afterwards (arrays built inside the test a
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import numpy as np
@@ -31,6 +32,11 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 settings.load_profile("lightfit")
+
+# The lightfit command turns on JAX's persistent compilation cache by default; tests that run it in-process
+# stay hermetic (no files under ~/.cache, no global JAX setting left behind). tests/test_engine.py checks
+# the cache in subprocesses of its own.
+os.environ["LIGHTFIT_CACHE_DIR"] = "off"
 
 
 # ------------------------------------------------------------------------------------------- precision

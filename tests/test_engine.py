@@ -231,3 +231,43 @@ def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
     assert abs(float(central)) > 1e-6  # the perturbation moves the fit: the comparison is not 0 == 0
     assert analytic == pytest.approx(float(central), rel=2e-3)
     assert float(jnp.max(jnp.abs(gradient[problem.num_used:]))) == 0.0  # padding rows carry no information
+
+
+CACHE_SCRIPT = """
+import json, sys
+import jax
+events = {"hits": 0, "compiled": []}
+jax.monitoring.register_event_listener(
+    lambda event, **kw: events.__setitem__("hits", events["hits"] + (event == "/jax/compilation_cache/cache_hits")))
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: events["compiled"].append(kw.get("fun_name", "?"))
+    if event == "/jax/core/compile/backend_compile_duration" else None)
+from lightfit.cli import main
+status = main(["fit", sys.argv[1], "--out", sys.argv[2], "--no-plots", "--quiet", "--cache-dir", sys.argv[3]])
+json.dump(dict(events, status=status), sys.stdout)
+"""
+
+
+def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
+    """``lightfit fit`` keeps compiled programs in ``--cache-dir``: a second, fresh process loads the fit
+    program from it instead of compiling it (the bundled example)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               JAX_PLATFORMS="cpu")
+    runs = []
+    for attempt in range(2):
+        completed = subprocess.run([sys.executable, "-c", CACHE_SCRIPT, str(root / "examples" / "sphere_1light"),
+                                    str(tmp_path / f"out{attempt}"), str(tmp_path / "cache")],
+                                   env=env, capture_output=True, text=True, timeout=600)
+        assert completed.returncode == 0, completed.stderr[-3000:]
+        runs.append(json.loads(completed.stdout))
+    assert runs[0]["status"] == 0 and runs[1]["status"] == 0
+    assert "fit_program" in runs[0]["compiled"] and runs[0]["hits"] == 0
+    assert "fit_program" not in runs[1]["compiled"] and runs[1]["hits"] >= 1, runs[1]
+    assert any((tmp_path / "cache").iterdir())

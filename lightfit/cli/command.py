@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from lightfit.cli import check, demo, fit, render
-from lightfit.cli.common import Parser, precision
+from lightfit.cli.common import Parser, compilation_cache, precision
 from lightfit.cli.console import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, PROG, Console, UsageError
 from lightfit.cli.version import VersionAction
 
@@ -45,6 +45,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             raise UsageError(f"expected a command: fit, render, check or demo (see {PROG} --help)")
         console = Console(quiet=args.quiet, debug=args.debug, json_lines=getattr(args, "json", False))
+        compilation_cache(args)
         with precision(getattr(args, "precision", None)):
             return args.run(args, console)
     except UsageError as error:

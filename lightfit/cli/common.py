@@ -72,6 +72,11 @@ def fraction(text: str) -> float:
 
 def add_common_options(parser: argparse.ArgumentParser, *, precision: bool = True) -> None:
     if precision:
+        cache = parser.add_mutually_exclusive_group()
+        cache.add_argument("--cache-dir", type=Path, default=None, metavar="DIR",
+                           help="keep compiled programs in DIR (default: $LIGHTFIT_CACHE_DIR, else "
+                                "~/.cache/lightfit/jax): a later command skips the compilation")
+        cache.add_argument("--no-cache", action="store_true", help="do not use the compilation cache")
         parser.add_argument("--precision", choices=PRECISIONS, default="f32",
                             help="f32 (default) or f64: float64 throughout (enabled before anything is "
                                  "traced)")
@@ -94,6 +99,15 @@ def add_solver_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--pixel-fraction", type=fraction, default=1.0,
                        help="fit a random fraction of the usable pixels (default 1)")
     group.add_argument("--seed", type=int, default=0, help="seed of the starts and pixel subsampling")
+
+
+def compilation_cache(args: argparse.Namespace):
+    """Turn on JAX's persistent compilation cache for a command that fits or renders (`lightfit.cache`)."""
+    from lightfit.cache import default_cache_dir, enable_compilation_cache
+
+    if not hasattr(args, "cache_dir") or args.no_cache:
+        return None  # a command without the options (check) compiles nothing worth keeping
+    return enable_compilation_cache(args.cache_dir if args.cache_dir is not None else default_cache_dir())
 
 
 @contextlib.contextmanager
