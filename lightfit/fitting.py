@@ -122,7 +122,7 @@ def template_rig(kinds, *, initial_rig: LightRig | None = None, templates: tuple
     if len(templates) != len(kinds):
         raise InvalidSceneError(f"fit: {len(templates)} light templates for {len(kinds)} lights")
     lights = []
-    for index, (kind, template) in enumerate(zip(kinds, templates)):
+    for index, (kind, template) in enumerate(zip(kinds, templates, strict=True)):
         if template is not None and template.kind != kind:
             raise InvalidSceneError(f"fit: lights[{index}] is {kind}, its template is {template.kind}")
         lights.append(template if template is not None else default_light(kind))
@@ -240,7 +240,7 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
         share = (time.perf_counter() - started) / max(len(indices), 1)
         for run_indices, run in runs:
             for position, index in enumerate(run_indices):
-                leaves = jax.tree_util.tree_map(lambda x: x[position], run["out"])
+                leaves = jax.tree_util.tree_map(lambda x, at=position: x[at], run["out"])
                 numbers[index] = (dict(vars(leaves), center=run["centers"][position]), share)
     solve_s = time.perf_counter() - solve_start
 
@@ -395,7 +395,7 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), pe
                                templates=[s["templates"] for s in settings], noises=[s["noise"] for s in settings],
                                helds=[s["held"] for s in settings], devices=devices, progress=progress)
         for position in sorted(set(owners)):
-            mine = [result for owner, result in zip(owners, results) if owner == position]
+            mine = [result for owner, result in zip(owners, results, strict=True) if owner == position]
             failed = next((result for result in mine if isinstance(result, Exception)), None)
             outcomes[position] = mine if per_image else mine[0]
             if failed is not None and not per_image:

@@ -161,7 +161,7 @@ class Parameterization(eqx.Module):
             raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, the free parameters expect {free.kinds}")
         light_floors, ambient_floor = intensity_scales(rig)
         lights = []
-        for light, floor in zip(rig.lights, light_floors):
+        for light, floor in zip(rig.lights, light_floors, strict=True):
             light = eqx.tree_at(lambda li: li.intensity, light, floor)
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction))
@@ -195,7 +195,7 @@ class Parameterization(eqx.Module):
             return block
 
         lights = []
-        for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases)):
+        for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases, strict=True)):
             if isinstance(light, DirectionalLight):
                 light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction + take(2) @ basis))
             elif isinstance(light, PointLight):

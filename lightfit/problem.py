@@ -40,7 +40,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.effects import Effects
 from lightfit.numerics import clipped_normal_mean, safe_divide
-from lightfit.raster import GBuffer, Surface, rasterize
+from lightfit.raster import GBuffer, rasterize
 from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 from lightfit.shading import shade, shade_ambient, shade_light
@@ -170,7 +170,7 @@ def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, ke
     as one ``(P,)`` G-buffer. One compiled gather per (view shapes, bucket): no eager ops per pixel count."""
     offsets = np.cumsum([0] + [g.vertex_surface.position.shape[0] for g in gbuffers])[:-1]
     per_pixel = []
-    for gbuffer, offset in zip(gbuffers, offsets):
+    for gbuffer, offset in zip(gbuffers, offsets, strict=True):
         shifted = eqx.tree_at(lambda g: g.vertex_ids, gbuffer, gbuffer.vertex_ids + int(offset))
         fields = (shifted.mask, shifted.depth, shifted.triangle_id, shifted.barycentrics, shifted.vertex_ids,
                   shifted.front_facing, shifted.surface)

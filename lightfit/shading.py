@@ -76,7 +76,10 @@ def _area(light: AreaLight, surface: Surface, kd, material, effects):
         squared_distance = dot(offset, offset)
         cos_emit = positive_part(-dot(to_light, emitter_normal))
         weight = cell_area * safe_divide(cos_emit, squared_distance)  # (..., S)
-    expand = (lambda x: x[..., None, :])
+
+    def expand(x):
+        return x[..., None, :]
+
     reflected = _reflected(expand(surface.normal), expand(surface.view_dir), to_light, expand(kd), material,
                            effects)
     return light.intensity * jnp.sum(weight[..., None] * reflected, axis=-2)

@@ -156,7 +156,7 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                       else "the data carry no information on it")
             flags.append(f"no highlight visible: shininess not constrained (n = {values[k]:.3g}, {detail})")
             explained.add("material.shininess")
-    loose = [name for name, ok in zip(names, constrained) if not ok and name not in explained]
+    loose = [name for name, ok in zip(names, constrained, strict=True) if not ok and name not in explained]
     if loose:
         flags.append("not constrained by the data: " + ", ".join(loose))
     p = len(names)

@@ -53,7 +53,7 @@ def test_batch_equals_single_fits(problems):
     results, stats = fit_batch(batch, free)
     assert stats.groups == 2 and stats.members == len(batch)
     assert 0.0 <= stats.padding_fraction < 0.5
-    for problem, result, truth in zip(batch, results, truths):
+    for problem, result, truth in zip(batch, results, truths, strict=True):
         single = lf.fit_problem(problem, free, options=FitOptions(n_starts=1))
         assert result.success and single.success
         np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),

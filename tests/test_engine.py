@@ -83,7 +83,7 @@ def test_structured_jacobian_equals_forward_mode(sphere, case):
                                    rtol=1e-5, atol=1e-5)
         scale = np.abs(np.asarray(expected)).max(axis=0) + 1e-30
         error = np.abs(np.asarray(jacobian) - np.asarray(expected)).max(axis=0) / scale
-        assert np.all(error < 1e-4), dict(zip(free.names(), error))
+        assert np.all(error < 1e-4), dict(zip(free.names(), error, strict=True))
 
 
 def test_misfit_ratio_tells_noise_from_misfit(sphere):

@@ -53,7 +53,7 @@ def photograph(mesh, material, rig, cameras, noise_fraction, seed=0):
     rng = np.random.default_rng(seed)
     photos = [np.clip(img + rng.normal(0.0, sigma, img.shape), 0.0, 1.0).astype(np.float32) for img in clean]
     noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
-    return [lf.Observation(cam, photo, name=f"view{i}") for i, (cam, photo) in enumerate(zip(cameras, photos))], noise
+    return [lf.Observation(cam, photo, name=f"view{i}") for i, (cam, photo) in enumerate(zip(cameras, photos, strict=True))], noise
 
 
 PHONG = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.3, shininess=32.0)
@@ -291,7 +291,7 @@ def test_monte_carlo_calibration(sphere):
     from lightfit.uncertainty import assess
 
     for i in range(replicates):
-        param = jax.tree_util.tree_map(lambda x: x[i], params)
+        param = jax.tree_util.tree_map(lambda x, at=i: x[at], params)
         rig, material = param.unpack(theta[i])
         error = np.asarray(rig.lights[0].direction, np.float64) - DIRECTION
         tilts.append(np.degrees(basis @ error))
