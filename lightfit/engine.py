@@ -458,12 +458,17 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
 
 
 def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:
-    """`fit_program` with the batch axis (a multiple of the device count) sharded over ``devices``: one program
-    compiled for all of them, each computing its own members."""
-    if len(devices) > 1:
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-        members = jax.device_put(members, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
-    return fit_program(members, free, options)
+    """`fit_program` with the batch (leading axis a multiple of the device count) split evenly over
+    ``devices``: each device fits its own slice, dispatched asynchronously, with no communication between
+    devices (members are independent). (A single program sharded over the devices put a cross-device
+    predicate into every loop iteration, and XLA's CPU backend deadlocked on it with forced host devices.)"""
+    if len(devices) == 1:
+        return fit_program(members, free, options)
+    size = jax.tree_util.tree_leaves(members)[0].shape[0] // len(devices)
+    outs = [fit_program(jax.device_put(jax.tree_util.tree_map(lambda x, k=k: x[k * size:(k + 1) * size],
+                                                              members), device), free, options)
+            for k, device in enumerate(devices)]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 
 # ------------------------------------------------------------------------------------ gradients of a fit

@@ -365,4 +365,6 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
     if robust is not None:
         r, slope = _diagonal_derivative(lambda x: x * _robust_factor(x, robust, robust_scale), r)
         jacobian = slope[..., None] * jacobian
-    return r.reshape(-1), jacobian.reshape(-1, free.size)
+    # Materialize both: XLA otherwise fuses this (erf-heavy) producer into each consumer (column norms,
+    # J^T J, the covariance's QR) and recomputes it per use; seen 20x slower on the CPU.
+    return jax.lax.optimization_barrier((r.reshape(-1), jacobian.reshape(-1, free.size)))

@@ -4,7 +4,7 @@
 
     lightfit fit DIR [DIR ...] [--out OUT] [--rig directional:1,point:1] [--solver lm|gn|dogleg|bfgs]
                  [--shared | --per-image] [--precision f32|f64] [--json] [--plots | --no-plots]
-                 [--quiet] [--overwrite] [--debug]
+                 [--quiet] [--overwrite] [--debug] [--cache-dir DIR | --no-cache]
     lightfit render DIR [--out OUT] [--result RESULT_JSON | --truth | --initial] [--overwrite]
     lightfit check DIR [DIR ...]
     lightfit demo [--out OUT] [--size 96]
