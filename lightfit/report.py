@@ -330,6 +330,7 @@ def result_to_json(result: FitResult, *, extra: dict | None = None) -> dict:
         "statistics": {"chi2": _finite_or_none(result.chi2),
                        "reduced_chi2": _finite_or_none(result.reduced_chi2), "ndata": result.ndata,
                        "nfree": result.nfree, "nvarys": result.nvarys,
+                       "misfit_ratio": _finite_or_none(result.misfit_ratio),
                        "noise_model": bool(result.noise_known)},
         "solver": {"name": result.solver, "linear_solver": result.linear_solver,
                    "precision": result.precision, "steps": result.steps, "starts": result.starts},

@@ -132,11 +132,9 @@ SHARDED_SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_batch_equals_single_device():
-    """With 2 forced host devices the batch axis is sharded (6 members padded to 8) and gives the same
-    results as one device, to 1% of a standard error (float32 reductions run in another order, so the
-    iterates differ in the last bits and the solver may stop one step apart). Two, not more: with more
-    virtual CPU devices than cores (4 on this 2-core machine) XLA's CPU backend deadlocked in the loops'
-    cross-device predicates."""
+    """With 2 forced host devices the batch (6 members padded to 8) is split over them, 4 each, and gives
+    the same results as one device, to 1% of a standard error (float32 reductions run in another order, so
+    the iterates differ in the last bits and the solver may stop one step apart)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,

@@ -656,4 +656,20 @@ def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsy
             if "direction" in light:
                 angle = lightfit.angle_between_deg(light["direction"], expected["direction"])
                 assert angle <= 0.1 * expected["direction_std_deg"] + 1e-4, angle
+        timing = data["timing"]  # this capture's shares of the batch: a total that holds its parts
+        assert timing["total_s"] >= timing["read_s"] + timing["fit_s"] >= data["time_s"] > 0, timing
+        assert data["solver"]["starts"] >= 1
     assert cli.main(["fit", str(first), "--batch", "--per-image", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_batch_honours_starts_and_records_the_history(good, tmp_path):
+    """--batch goes through the same engine as a single fit: ``--starts`` is its start budget (at most that
+    many are solved; before, --batch silently used 1) and with plots the convergence history of the final
+    solve is recorded (before: an empty convergence plot)."""
+    first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
+    out = tmp_path / "out"
+    assert cli.main(["fit", str(first), str(second), "--batch", "--starts", "2", "--out", str(out)]) == 0
+    for name in ("first", "second"):
+        data = _result(out, name)
+        assert data["success"] is True and 1 <= data["solver"]["starts"] <= 2
+        assert len(data["history"]) >= 2 and (out / name / "convergence.png").stat().st_size > 0

@@ -248,6 +248,7 @@ def fit_capture(path: Path, name: str, settings: FitSettings, console: Console,
     else:
         capture, truth, fitted = prefit.capture, prefit.truth, prefit.fitted
         read_s, fit_s = prefit.read_s, prefit.fit_s
+        start -= read_s + fit_s  # this capture's shares of the batch's reading and fitting count in its total
     if isinstance(fitted, (CaptureError, InvalidSceneError)):
         return finish("invalid", f"{path}: {fitted}", fitted)
     if isinstance(fitted, Exception):  # a failed fit is reported and the batch goes on
