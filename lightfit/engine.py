@@ -1,4 +1,5 @@
-"""The fit engine: one compiled program per static structure, from a built `Problem` to every number a result needs.
+"""The fit engine: one compiled program per static structure, from a built `Problem` to every number a result
+needs.
 
 What runs on the device, for each member of a batch (a single fit is a batch of one):
 
@@ -9,15 +10,16 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    `lightfit.problem.residuals_and_jacobian`). Further starts are solved, one at a time, only while the best
    solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit``. With a noise
    model the misfit ratio is the reduced chi-square; without one it is the residual variance over a noise
-   variance estimated from differences of neighbouring pixels (raster-order neighbours of the same view), which
-   is ~1 for a model that explains the photo up to noise and grows with any smooth misfit such as a light in
-   the wrong place. An easy capture therefore costs one solve, and a vmapped batch does not wait for the
-   slowest of four starts. (`misfit_ratio` is the one place this decision is made.)
+   variance estimated from differences of neighbouring pixels (raster-order neighbours of the same view),
+   which is ~1 for a model that explains the photo up to noise and grows with any smooth misfit such as a
+   light in the wrong place. An easy capture therefore costs one solve, and a vmapped batch does not wait for
+   the slowest of four starts. (`misfit_ratio` is the one place this decision is made.)
 3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
    solved again from itself (the same compiled solve).
-4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR + SVD),
-   natural units, each light's lit fraction and the chi-square with each light switched off; the cost after
-   each step of the final solve when ``record_history`` is set (the same solver stepped from the same anchor).
+4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
+   SVD), natural units, each light's lit fraction and the chi-square with each light switched off; the cost
+   after each step of the final solve when ``record_history`` is set (the same solver stepped from the same
+   anchor).
 
 The host (`lightfit.fitting`) only pads, groups and stacks problems, and turns `EngineOutput` into words
 (`lightfit.uncertainty.result_from_output`). Static structure (light kinds, effects, free parameters,
@@ -56,8 +58,8 @@ from lightfit.shading import shade_light
 
 # The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
 # optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
-# first steps are Gauss-Newton-like instead of a slow crawl. It does not move the minimizer; the residual-change
-# test then reads atol / 100 in whitened units (the parameter-step test is unchanged).
+# first steps are Gauss-Newton-like instead of a slow crawl. It does not move the minimizer; the
+# residual-change test then reads atol / 100 in whitened units (the parameter-step test is unchanged).
 _DAMPING_HEADROOM = 100.0
 # Singular values of the column-equilibrated whitened Jacobian below this fraction of the largest span the
 # null space.
@@ -83,7 +85,8 @@ class NoiseParameters(eqx.Module):
 
     def weights(self, linear: jnp.ndarray) -> jnp.ndarray:
         """Inverse standard deviations at noiseless linear values."""
-        variance = NoiseModel.variance_of(linear, self.gain, self.read_sigma, self.quantization_step, self.srgb)
+        variance = NoiseModel.variance_of(linear, self.gain, self.read_sigma, self.quantization_step,
+                                          self.srgb)
         return safe_divide(1.0, jnp.sqrt(variance))
 
 
@@ -111,7 +114,8 @@ class EngineOutput(eqx.Module):
     Attributes:
         rig, material: the solution (re-anchored: directions unit, intensities floored at their anchors).
         values, factor: ``(p,)`` natural value per entry and the factor from local to natural units.
-        covariance: ``(p, p)`` of the local parameters (scaled by the reduced chi-square without a noise model).
+        covariance: ``(p, p)`` of the local parameters (scaled by the reduced chi-square without a noise
+            model).
         singular_values: ``(p,)`` of the column-equilibrated whitened Jacobian; unconstrained: ``(p,)`` bool.
         chi2: of the (robustified) whitened residuals; chi2_plain: without the robust loss; ndata: residuals
             that count; misfit: the misfit ratio at the solution (see the module docstring).
@@ -161,7 +165,8 @@ def solver_residuals(options: FitOptions):
     tangent: the engine never differentiates through the solver loop (see `solve_rig` for gradients of a fit),
     and a tangent on the problem raises instead of being dropped silently.
     """
-    scale = 1.0 if options.solver == "bfgs" else _DAMPING_HEADROOM  # BFGS line-searches the cost: keep it O(N)
+    # BFGS line-searches the cost: keep it O(N)
+    scale = 1.0 if options.solver == "bfgs" else _DAMPING_HEADROOM
 
     @jax.custom_jvp
     def fn(theta, args):
@@ -211,7 +216,8 @@ def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
 def solve_starts(problem: Problem, params: Parameterization, options: FitOptions):
     """Solve one problem from a batch of anchors (leading axis of ``params``): the scaled parameterizations,
     ``theta``, cost, status index and steps per start. The solve alone (benchmarks, tests)."""
-    param, theta, cost, _, status, steps = jax.vmap(solve_one, in_axes=(None, 0, None))(problem, params, options)
+    param, theta, cost, _, status, steps = jax.vmap(solve_one,
+                                                    in_axes=(None, 0, None))(problem, params, options)
     return param, theta, cost, status, steps
 
 
@@ -219,7 +225,8 @@ def solve_starts(problem: Problem, params: Parameterization, options: FitOptions
 def solve_many(problems: Problem, params: Parameterization, options: FitOptions):
     """Independent solves of a stacked batch of problems, each from its own anchor (leading axes): the
     scaled parameterization, ``theta``, cost, status index and steps per member."""
-    param, theta, cost, _, status, steps = jax.vmap(solve_one, in_axes=(0, 0, None))(problems, params, options)
+    param, theta, cost, _, status, steps = jax.vmap(solve_one,
+                                                    in_axes=(0, 0, None))(problems, params, options)
     return param, theta, cost, status, steps
 
 
@@ -312,7 +319,8 @@ def covariance_from_jacobian(jacobian: jnp.ndarray, scale) -> tuple:
     return matrix, jnp.where(finite, s, 0.0), unconstrained
 
 
-def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, options: FitOptions):
+def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
+                    options: FitOptions):
     """Numbers at a solution (re-anchored there): see `EngineOutput`."""
     param = Parameterization.anchored(rig, material, free, problem.length_scale)
     rig, material = param.unpack(param.zeros())  # the anchored (floored, normalized) solution itself
@@ -371,13 +379,14 @@ def _starts(member: EngineInput, free: FreeParameters, options: FitOptions):
     problem, template = member.problem, member.template
     materials, distinct = _shininess_materials(problem, free)
     candidates = initial.candidate_rigs(problem, template, options.n_candidates, options.seed)
-    rigs = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template, candidates)
+    rigs = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template,
+                                  candidates)
     solved, costs = initial.score_candidates(problem, rigs, materials, free.ambient)  # (C + 1, M)
     costs = jnp.where(distinct[None, :], costs, jnp.inf)
     # Slot 0 is the user's guess: always solved first when given (with its own material), never otherwise.
     first = jnp.where(member.use_start, -jnp.inf, jnp.inf)
-    costs = costs.at[0].set(jnp.where(jnp.arange(costs.shape[1]) == 0, first, jnp.where(member.use_start,
-                                                                                           costs[0], jnp.inf)))
+    costs = costs.at[0].set(jnp.where(jnp.arange(costs.shape[1]) == 0, first,
+                                      jnp.where(member.use_start, costs[0], jnp.inf)))
     count = min(options.n_starts, costs.size)
     order = jax.lax.top_k(-costs.reshape(-1), count)[1]
     which, rung = order // costs.shape[1], order % costs.shape[1]
@@ -425,7 +434,8 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
         better = jnp.where(searching, cost < best_cost, jnp.isfinite(cost))
         best_param, best_theta = _tree_select(better, (param, theta), (best_param, best_theta))
         best_cost, best_misfit, best_status = (jnp.where(better, new, old) for new, old in
-                                               ((cost, best_cost), (misfit, best_misfit), (status, best_status)))
+                                               ((cost, best_cost), (misfit, best_misfit),
+                                                (status, best_status)))
         next_start = next_start + searching
         more = searching & (best_misfit > options.search_misfit) & (next_start < count) \
             & jnp.isfinite(start_costs[jnp.minimum(next_start, count - 1)])
@@ -458,11 +468,12 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
 
 
 def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:
-    """`fit_program` with the batch axis (a multiple of the device count) sharded over ``devices``: one program
-    compiled for all of them, each computing its own members."""
+    """`fit_program` with the batch axis (a multiple of the device count) sharded over ``devices``: one
+    program compiled for all of them, each computing its own members."""
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-        members = jax.device_put(members, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
+        members = jax.device_put(members,
+                                 jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
     return fit_program(members, free, options)
 
 
@@ -489,7 +500,8 @@ def _implicit_optimum(theta, problem: Problem, param: Parameterization, options:
     @optimum.defjvp
     def optimum_jvp(primals, tangents):
         (problem,), (problem_dot,) = primals, tangents
-        gradient_dot = jax.jvp(lambda pr: _cost_gradient(theta, pr, param, options), (problem,), (problem_dot,))[1]
+        gradient_dot = jax.jvp(lambda pr: _cost_gradient(theta, pr, param, options), (problem,),
+                               (problem_dot,))[1]
         hessian = jax.jacfwd(lambda t: _cost_gradient(t, problem, param, options))(theta)
         return theta, -jnp.linalg.pinv(hessian, rtol=1e-10) @ gradient_dot
 

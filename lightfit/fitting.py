@@ -70,14 +70,15 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
         ks = False
     free = FreeParameters(kinds, ambient=ambient, shininess=shininess, ks=ks, albedo_scale=albedo_scale)
     if free.held_intensity is not None:
-        held.append(f"lights[{free.held_intensity}].intensity: held at its initial value (gauge: with the albedo "
-                    "scale free only albedo x intensity is identifiable)")
+        held.append(f"lights[{free.held_intensity}].intensity: held at its initial value (gauge: with the "
+                    "albedo scale free only albedo x intensity is identifiable)")
     return free, tuple(held)
 
 
 def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
-            ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False, fit_albedo_scale: bool = False,
-            shading: str = "pixel", specular_model: str = "phong", specular: bool | None = None
+            ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False,
+            fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
+            specular: bool | None = None
             ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
     """The effects to trace, the free parameters and what is held (in words) for a fit of this rig: the one
     place where both are derived for a fit."""
@@ -100,7 +101,8 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
 
 def default_light(kind: str, samples_per_side: int = _DEFAULT_AREA_SAMPLES):
     """A template light of ``kind`` with the defaults a fit holds when nothing else is known: inverse-square
-    fall-off for point lights; a 1 x 1 area light facing the object (zero normal) with ``samples_per_side``."""
+    fall-off for point lights; a 1 x 1 area light facing the object (zero normal) with
+    ``samples_per_side``."""
     if kind == "directional":
         return DirectionalLight((0.0, 0.0, 1.0))
     if kind == "point":
@@ -190,7 +192,8 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
     Args:
         problems: built problems (`lightfit.build_problem`), one per capture (or per image).
         free: the free parameters, one for all or one per problem.
-        options: solver settings (the same for all; ``n_starts``, re-weighting and history as in a single fit).
+        options: solver settings (the same for all; ``n_starts``, re-weighting and history as in a single
+            fit).
         initial_rigs: optional per-problem starting rigs.
         templates: optional per-problem light templates (see `template_rig`).
         noises: per-problem noise models (re-weighting with shot noise; all fits are whitened by the problem's
@@ -281,8 +284,8 @@ def fit_problem(problem: Problem, free: FreeParameters, *, options: FitOptions =
         whatever the engine raised for this problem (bad structure, a failing compilation).
     """
     start = time.perf_counter()
-    (outcome,), _ = fit_batch([problem], free, options=options, initial_rigs=[initial_rig], templates=[templates],
-                              noises=[noise], helds=[held])
+    (outcome,), _ = fit_batch([problem], free, options=options, initial_rigs=[initial_rig],
+                              templates=[templates], noises=[noise], helds=[held])
     if isinstance(outcome, Exception):
         raise outcome
     return dataclasses.replace(outcome, time_s=time.perf_counter() - start)
@@ -313,13 +316,14 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
     """
     start = time.perf_counter()
     effects, free, held = prepare(mesh, material, kinds=kinds, initial_rig=initial_rig, ambient=ambient,
-                                  fit_shininess=fit_shininess, fit_ks=fit_ks, fit_albedo_scale=fit_albedo_scale,
-                                  shading=shading, specular_model=specular_model, specular=specular)
+                                  fit_shininess=fit_shininess, fit_ks=fit_ks,
+                                  fit_albedo_scale=fit_albedo_scale, shading=shading,
+                                  specular_model=specular_model, specular=specular)
     sensor = Sensor() if sensor is None else sensor
     problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
                                pixel_fraction=options.pixel_fraction, seed=options.seed)
-    result = fit_problem(problem, free, options=options, initial_rig=initial_rig, noise=noise, templates=templates,
-                         held=held)
+    result = fit_problem(problem, free, options=options, initial_rig=initial_rig, noise=noise,
+                         templates=templates, held=held)
     return dataclasses.replace(result, time_s=time.perf_counter() - start)
 
 
@@ -353,7 +357,8 @@ def capture_templates(capture, kinds=None) -> tuple | None:
 
 
 def capture_observations(capture) -> list[Observation]:
-    return [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name) for view in capture.views]
+    return [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name)
+            for view in capture.views]
 
 
 def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
@@ -364,7 +369,8 @@ def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     observations = capture_observations(capture)
     groups = [[view] for view in observations] if per_image else [observations]
     problems = [build_problem(capture.mesh, capture.material, group, effects, capture.sensor, noise,
-                              pixel_fraction=options.pixel_fraction, seed=options.seed)[0] for group in groups]
+                              pixel_fraction=options.pixel_fraction, seed=options.seed)[0]
+                for group in groups]
     member = dict(free=free, initial_rig=settings["initial_rig"], templates=capture_templates(capture, kinds),
                   noise=noise, held=held)
     return problems, member
@@ -392,7 +398,8 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), pe
     if problems:
         results, _ = fit_batch(problems, [s["free"] for s in settings], options=options,
                                initial_rigs=[s["initial_rig"] for s in settings],
-                               templates=[s["templates"] for s in settings], noises=[s["noise"] for s in settings],
+                               templates=[s["templates"] for s in settings],
+                               noises=[s["noise"] for s in settings],
                                helds=[s["held"] for s in settings], devices=devices, progress=progress)
         for position in sorted(set(owners)):
             mine = [result for owner, result in zip(owners, results) if owner == position]

@@ -100,7 +100,8 @@ def fibonacci_directions(count: int, around: jnp.ndarray, max_angle_deg: float =
     sin_theta = jnp.sqrt(jnp.clip(1.0 - cos_theta ** 2, 0.0, None))
     phi = np.pi * (1.0 + 5 ** 0.5) * i
     local = jnp.stack([sin_theta * jnp.cos(phi), sin_theta * jnp.sin(phi), cos_theta], axis=1)
-    helper = jnp.where(jnp.abs(around[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], dtype), jnp.array([0.0, 1.0, 0.0], dtype))
+    helper = jnp.where(jnp.abs(around[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], dtype),
+                       jnp.array([0.0, 1.0, 0.0], dtype))
     e1 = safe_normalize(helper - jnp.dot(helper, around) * around)
     e2 = jnp.cross(around, e1)
     return local @ jnp.stack([e1, e2, around])

@@ -76,7 +76,8 @@ def positive_part(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
 
 def safe_divide(numerator: Float[ArrayLike, "..."], denominator: Float[ArrayLike, "..."],
                 fallback: float = 0.0) -> Float[Array, "..."]:
-    """``numerator / denominator`` where the denominator is non-zero, ``fallback`` (zero gradient) elsewhere."""
+    """``numerator / denominator`` where the denominator is non-zero, ``fallback`` (zero gradient)
+    elsewhere."""
     denominator = jnp.asarray(denominator)
     nonzero = denominator != 0
     return jnp.where(nonzero, numerator / jnp.where(nonzero, denominator, 1.0), fallback)

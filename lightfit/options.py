@@ -1,10 +1,10 @@
 """`FitOptions`: how a fit is solved (static data: every field is part of the compiled program's key).
 
 Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
-(``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is a
-small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of squares.
-On this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes non-finite,
-results for identical inputs, so the default is deliberate and repeatability is tested.
+(``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is
+a small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of
+squares. On this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes
+non-finite, results for identical inputs, so the default is deliberate and repeatability is tested.
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ class FitOptions:
             raise InvalidSceneError(f"fit: linear_solver must be one of {tuple(LINEAR_SOLVERS)}, "
                                     f"got {self.linear_solver!r}")
         if self.robust is not None and self.robust not in ROBUST_LOSSES:
-            raise InvalidSceneError(f"fit: robust must be None or one of {ROBUST_LOSSES}, got {self.robust!r}")
+            raise InvalidSceneError(f"fit: robust must be None or one of {ROBUST_LOSSES}, "
+                                    f"got {self.robust!r}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
         if not self.search_misfit > 0:

@@ -4,7 +4,8 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 
 * directional light direction: ``normalize(d0 + a e1 + b e2)`` with ``(e1, e2)`` an orthonormal basis of the
   tangent plane at ``d0`` -- two degrees of freedom, no pole singularity, ``(a, b)`` in radians near 0;
-* point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene radius);
+* point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene
+  radius);
 * intensities (per light and ambient, per RGB channel): ``I0 * exp(theta)`` with ``I0`` floored at ``1e-4`` of
   the rig's largest intensity, so intensities stay positive and ``theta`` is a relative change. Positivity
   matters: with a linear map a multi-light fit can trade a negative light against a brighter one and settle in
@@ -16,8 +17,8 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 Every ``exp`` here is `lightfit.numerics.safe_exp` (flat beyond ``theta = 30``), so no solver step, however
 large, makes a value infinite.
 
-Gauge: with the albedo scale free, only albedo x intensity is identifiable, so the intensity of light 0 is held
-at its anchor value (`FreeParameters.held_intensity` says so and the report repeats it).
+Gauge: with the albedo scale free, only albedo x intensity is identifiable, so the intensity of light 0 is
+held at its anchor value (`FreeParameters.held_intensity` says so and the report repeats it).
 
 Re-anchoring at a solution (`Parameterization.anchored`) makes ``theta`` local coordinates there; the
 covariance of ``theta`` at 0 is then in radians (directions), relative units (intensities, n - 1) and scene
@@ -133,7 +134,8 @@ class FreeParameters:
 def tangent_basis(direction: Float[Array, "3"]) -> Float[Array, "2 3"]:
     """An orthonormal basis ``(e1, e2)`` of the plane perpendicular to unit ``direction``."""
     d = safe_normalize(direction)
-    helper = jnp.where(jnp.abs(d[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], d.dtype), jnp.array([0.0, 1.0, 0.0], d.dtype))
+    helper = jnp.where(jnp.abs(d[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], d.dtype),
+                       jnp.array([0.0, 1.0, 0.0], d.dtype))
     e1 = safe_normalize(helper - jnp.dot(helper, d) * d)
     return jnp.stack([e1, jnp.cross(d, e1)])
 
@@ -158,7 +160,8 @@ class Parameterization(eqx.Module):
         """Anchor at ``rig``/``material``: normalizes directions and floors intensities (at
         `intensity_scales`) and ``n - 1`` so that every log-parameter is finite."""
         if rig.kinds != free.kinds:
-            raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, the free parameters expect {free.kinds}")
+            raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, "
+                                    f"the free parameters expect {free.kinds}")
         light_floors, ambient_floor = intensity_scales(rig)
         lights = []
         for light, floor in zip(rig.lights, light_floors):
@@ -197,9 +200,11 @@ class Parameterization(eqx.Module):
         lights = []
         for index, (light, basis) in enumerate(zip(self.anchor_rig.lights, self.bases)):
             if isinstance(light, DirectionalLight):
-                light = eqx.tree_at(lambda li: li.direction, light, safe_normalize(light.direction + take(2) @ basis))
+                light = eqx.tree_at(lambda li: li.direction, light,
+                                    safe_normalize(light.direction + take(2) @ basis))
             elif isinstance(light, PointLight):
-                light = eqx.tree_at(lambda li: li.position, light, light.position + self.length_scale * take(3))
+                light = eqx.tree_at(lambda li: li.position, light,
+                                    light.position + self.length_scale * take(3))
             elif isinstance(light, AreaLight):
                 light = eqx.tree_at(lambda li: li.center, light, light.center + self.length_scale * take(3))
             if self.free.held_intensity != index:
@@ -223,8 +228,8 @@ class Parameterization(eqx.Module):
 
 
 def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
-    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)``: the anchor
-    value, and so the intensity change of a unit step of the log-parameter there.
+    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)``: the
+    anchor value, and so the intensity change of a unit step of the log-parameter there.
 
     ``peak`` is the largest intensity *in the same units* (1e-12 if all are zero): ambient and directional
     lights are irradiances, a point light's intensity is an irradiance times distance squared and an area
@@ -232,7 +237,8 @@ def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Floa
     has intensity ~1e6, which floored the ambient term at ~100, 2000 times the true value, and the fit ended
     with a reduced chi-square of 14000.)"""
     units = {"directional": "irradiance", "point": "point", "area": "area"}
-    terms = [(units[light.kind], light.intensity) for light in rig.lights] + [("irradiance", rig.ambient.intensity)]
+    terms = [(units[light.kind], light.intensity)
+             for light in rig.lights] + [("irradiance", rig.ambient.intensity)]
     floors = {}
     for unit in sorted({unit for unit, _ in terms}):  # a fixed trace order
         peak = jnp.max(jnp.abs(jnp.stack([intensity for u, intensity in terms if u == unit])))
@@ -245,15 +251,16 @@ def natural_units(rig: LightRig, material: Material, free: FreeParameters, lengt
                   ) -> tuple[Float[Array, " p"], Float[Array, " p"]]:
     """Per ``theta`` entry, for a parameterization anchored at ``rig``/``material``: the natural value (tilts
     0, since the direction is reported as a vector; intensities linear RGB; positions world units; ``n``;
-    scales 1) and the factor from local units to natural units (degrees per radian for tilts, `intensity_scales`
-    for intensities, the value for the log-scales, ``length_scale`` for positions, ``n - 1`` for shininess).
-    Jit-able (the engine computes them on the device)."""
+    scales 1) and the factor from local units to natural units (degrees per radian for tilts,
+    `intensity_scales` for intensities, the value for the log-scales, ``length_scale`` for positions,
+    ``n - 1`` for shininess). Jit-able (the engine computes them on the device)."""
     dtype = material.kd.dtype
     values: list = []
     scale: list = []
 
     def add(value, factor):
-        values.append(jnp.broadcast_to(jnp.asarray(value, dtype), jnp.shape(jnp.asarray(factor, dtype))).reshape(-1))
+        values.append(jnp.broadcast_to(jnp.asarray(value, dtype),
+                                       jnp.shape(jnp.asarray(factor, dtype))).reshape(-1))
         scale.append(jnp.asarray(factor, dtype).reshape(-1))
 
     light_scales, ambient_scale = intensity_scales(rig)

@@ -20,10 +20,10 @@ channel at the top code are dropped: a clipped value says only "at least this br
 **Clipping in the mean.** The camera clips its noisy reading at 0, and the pixels kept are those whose reading
 stayed below the top. With a noise model the residual therefore compares the photo with the mean of such a
 reading, `lightfit.numerics.clipped_normal_mean` of the model at the pixel's noise standard deviation, not
-with the model itself: in dark regions (a dim photo, a black background under a strong light) the clipped noise
-averages ``0.4 sigma`` above zero, and next to saturated regions the kept readings average below full scale;
-compared with the raw model both biased intensities by 2 to 4 standard errors. More than 5 standard deviations
-from 0 and from full scale the two agree to float precision.
+with the model itself: in dark regions (a dim photo, a black background under a strong light) the clipped
+noise averages ``0.4 sigma`` above zero, and next to saturated regions the kept readings average below full
+scale; compared with the raw model both biased intensities by 2 to 4 standard errors. More than 5 standard
+deviations from 0 and from full scale the two agree to float precision.
 """
 
 from __future__ import annotations
@@ -208,7 +208,8 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
         camera = view.camera
         expected = (camera.height, camera.width, 3)
         if view.pixels.shape != expected:
-            raise InvalidSceneError(f"{view.name}: photo has shape {view.pixels.shape}, the camera expects {expected}")
+            raise InvalidSceneError(f"{view.name}: photo has shape {view.pixels.shape}, "
+                                    f"the camera expects {expected}")
         gbuffer = rasterize(mesh, camera)
         usable = np.array(gbuffer.mask)
         if view.mask is not None:
@@ -221,8 +222,8 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
             index = np.sort(rng.choice(index, size=keep, replace=False)) if len(index) else index
         values = to_linear(view.pixels, sensor).reshape(-1, 3)[index]
         if not np.all(np.isfinite(values)):
-            raise InvalidSceneError(f"{view.name}: {int(np.sum(~np.isfinite(values).all(axis=1)))} foreground "
-                                    "pixels are NaN or infinite")
+            raise InvalidSceneError(f"{view.name}: {int(np.sum(~np.isfinite(values).all(axis=1)))} "
+                                    "foreground pixels are NaN or infinite")
         gbuffers.append(gbuffer)
         observed.append(values)
         indices.append(index)
@@ -230,7 +231,8 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
         offset += camera.height * camera.width
     total = sum(len(index) for index in indices)
     if total == 0:
-        raise InvalidSceneError("fit: no usable pixel in any view (object not visible, masked out or saturated)")
+        raise InvalidSceneError("fit: no usable pixel in any view (object not visible, masked out or "
+                                "saturated)")
     size = pixel_bucket(total)
     dtype = mesh.vertices.dtype
     padding = size - total
@@ -259,7 +261,8 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
         effects=effects,
         noise_known=noise is not None,
     )
-    layout = PixelLayout(tuple(v.camera.height for v in observations), tuple(v.camera.width for v in observations),
+    layout = PixelLayout(tuple(v.camera.height for v in observations),
+                         tuple(v.camera.width for v in observations),
                          tuple(indices), tuple(v.name for v in observations))
     return problem, layout
 
@@ -310,7 +313,8 @@ def _diagonal_derivative(fn, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: str | None = None,
                            robust_scale: float = 3.0) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Whitened residuals ``(3 P,)`` and their Jacobian ``(3 P, p)`` at ``theta``, using the model's structure.
+    """Whitened residuals ``(3 P,)`` and their Jacobian ``(3 P, p)`` at ``theta``, using the model's
+    structure.
 
     The image is ``exposure * (sum_k I_k * c_k + Ia * a)``: ``c_k`` is light ``k``'s image at unit intensity
     (it depends on the light's geometry and the free material parts only), ``a = ka * albedo`` the ambient
@@ -345,7 +349,8 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
             tangents = jnp.eye(free.size, dtype=theta.dtype)[np.asarray(dependencies)]
             image, image_jacobian = jax.vmap(lambda v: jax.jvp(unit_image, (theta,), (v,)),
                                              out_axes=(None, -1))(tangents)
-            jacobian = jacobian.at[..., np.asarray(dependencies)].add(light.intensity[:, None] * image_jacobian)
+            jacobian = jacobian.at[..., np.asarray(dependencies)].add(light.intensity[:, None]
+                                                                      * image_jacobian)
         else:
             image = unit_image(theta)
         intensity_jacobian = jax.jacfwd(intensity_of(index))(theta)  # (3, p)

@@ -1,8 +1,8 @@
 """Sensor model: linear radiance to the pixel values a camera records.
 
-``pixel = encode(clip(exposure * radiance, 0, 1))`` where ``encode`` is the sRGB transfer curve or the identity.
-Noise (shot, read, quantization) is not part of the forward model; `data_synth` adds it after this step, and the
-fit excludes pixels that clipped.
+``pixel = encode(clip(exposure * radiance, 0, 1))`` where ``encode`` is the sRGB transfer curve or the
+identity. Noise (shot, read, quantization) is not part of the forward model; `data_synth` adds it after this
+step, and the fit excludes pixels that clipped.
 """
 
 from __future__ import annotations
@@ -38,13 +38,15 @@ def srgb_to_linear(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
 def linear_to_srgb_np(x: np.ndarray) -> np.ndarray:
     """Host (NumPy) version of `linear_to_srgb`, for file I/O."""
     x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= _SRGB_LINEAR_KNEE, 12.92 * x, 1.055 * np.maximum(x, _SRGB_LINEAR_KNEE) ** (1 / 2.4) - 0.055)
+    return np.where(x <= _SRGB_LINEAR_KNEE, 12.92 * x,
+                    1.055 * np.maximum(x, _SRGB_LINEAR_KNEE) ** (1 / 2.4) - 0.055)
 
 
 def srgb_to_linear_np(x: np.ndarray) -> np.ndarray:
     """Host (NumPy) version of `srgb_to_linear`, for file I/O."""
     x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= _SRGB_ENCODED_KNEE, x / 12.92, ((np.maximum(x, _SRGB_ENCODED_KNEE) + 0.055) / 1.055) ** 2.4)
+    return np.where(x <= _SRGB_ENCODED_KNEE, x / 12.92,
+                    ((np.maximum(x, _SRGB_ENCODED_KNEE) + 0.055) / 1.055) ** 2.4)
 
 
 class Sensor(eqx.Module):
@@ -72,7 +74,8 @@ class Sensor(eqx.Module):
 @dataclasses.dataclass(frozen=True)
 class NoiseModel:
     """Camera noise, in units of the sensor's linear ``[0, 1]`` range (after exposure), applied in this order:
-    Poisson shot noise, Gaussian read noise, clipping, encoding (sRGB or linear), quantization to ``bit_depth``.
+    Poisson shot noise, Gaussian read noise, clipping, encoding (sRGB or linear), quantization to
+    ``bit_depth``.
 
     Attributes:
         gain: shot-noise gain; a linear value ``x`` is ``Poisson(x / gain) * gain`` (``1 / gain`` electrons at
@@ -108,8 +111,8 @@ class NoiseModel:
 
     def linear_variance_np(self, linear: np.ndarray) -> np.ndarray:
         """Host (NumPy, float64) version of `linear_variance`."""
-        return self.variance_of(np.asarray(linear, np.float64), self.gain, self.read_sigma, self.quantization_step,
-                                self.srgb, np)
+        return self.variance_of(np.asarray(linear, np.float64), self.gain, self.read_sigma,
+                                self.quantization_step, self.srgb, np)
 
     @staticmethod
     def variance_of(linear, gain, read_sigma, quantization_step, srgb: bool, xp=jnp):

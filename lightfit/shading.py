@@ -4,7 +4,8 @@ For every point and light::
 
     I = ka * albedo * Ia + sum_k att_k * Ip_k * (kd * albedo * max(N.L, 0) + ks * max(R.V, 0)^n * [N.L > 0])
 
-where ``albedo`` is the mesh's vertex color or texture multiplier (1 without either), with ``R = 2 (N.L) N - L`` (Phong) or ``(N.H)^n, H = normalize(L + V)`` (Blinn-Phong), per RGB channel.
+where ``albedo`` is the mesh's vertex color or texture multiplier (1 without either), with
+``R = 2 (N.L) N - L`` (Phong) or ``(N.H)^n, H = normalize(L + V)`` (Blinn-Phong), per RGB channel.
 ``att`` is 1 for directional lights, ``1 / (c + l d + q d^2)`` for point lights and, for area lights, the
 midpoint-rule weight of each sample (``cell_area * max(cos_emit, 0) / d^2``; see `AreaLight`).
 
@@ -97,7 +98,8 @@ def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Fl
         return material.ka * rig.ambient.intensity * surface.albedo
 
 
-def shade_surface(surface: Surface, rig: LightRig, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+def shade_surface(surface: Surface, rig: LightRig, material: Material,
+                  effects: Effects) -> Float[Array, "... 3"]:
     """Outgoing linear radiance ``(..., 3)`` toward the camera at each point of ``surface``."""
     effects.check_rig(rig)
     radiance = jnp.zeros_like(surface.position)
@@ -109,7 +111,8 @@ def shade_surface(surface: Surface, rig: LightRig, material: Material, effects: 
 
 
 def shade(gbuffer: GBuffer, rig: LightRig, material: Material, effects: Effects) -> Float[Array, "... 3"]:
-    """Shade a G-buffer (image ``(H, W)`` or compacted ``(P,)``): linear radiance ``(..., 3)``, 0 on background.
+    """Shade a G-buffer (image ``(H, W)`` or compacted ``(P,)``): linear radiance ``(..., 3)``, 0 on
+    background.
 
     ``effects.shading == "pixel"`` lights every pixel's own point and normal (Phong shading);
     ``"vertex"`` lights the mesh vertices and interpolates their colors with the barycentrics (Gouraud).

@@ -91,8 +91,8 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
     center = np.asarray(numbers["center"], np.float64)
     for index, light in enumerate(rig.lights):
         if float(numbers["lit_fraction"][index]) < _UNLIT_FRACTION:
-            flags.append(f"lights[{index}] ({light.kind}) lights none of the visible pixels (it is behind the "
-                         "object): its direction and intensity are not constrained")
+            flags.append(f"lights[{index}] ({light.kind}) lights none of the visible pixels (it is behind "
+                         "the object): its direction and intensity are not constrained")
             explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     covariance = correlation * np.outer(std, std)
     chi2_on = float(numbers["chi2_plain"])
@@ -110,7 +110,8 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         if len(rig.lights) > 1:
             causes += ", or it nearly coincides with another light that took its share"
         flags.append(f"lights[{index}] ({light.kind}) is not detected: switching it off raises chi-square by "
-                     f"only {delta:.3g}, so its intensity and {where} are not constrained (it may be {causes})")
+                     f"only {delta:.3g}, so its intensity and {where} are not constrained "
+                     f"(it may be {causes})")
         explained.update(name for name in names if name.startswith(f"lights[{index}]."))
     for index, light in enumerate(rig.lights):
         if light.kind == "directional" or f"lights[{index}].position.x" in explained:
@@ -120,8 +121,9 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         distance = float(np.linalg.norm(offset))
         radial = offset / max(distance, 1e-30)
         radial_std = float(np.sqrt(max(radial @ covariance[np.ix_(block, block)] @ radial, 0.0)))
-        # The signature of "only I / d^2 is seen": the distance trades against the intensity. A linearized error
-        # bar alone misses it (the likelihood has a flat tail toward infinity that a quadratic cannot show).
+        # The signature of "only I / d^2 is seen": the distance trades against the intensity. A linearized
+        # error bar alone misses it (the likelihood has a flat tail toward infinity that a quadratic cannot
+        # show).
         rho = 0.0
         if f"lights[{index}].intensity.r" in names and radial_std > 0:
             for c in "rgb":
@@ -140,14 +142,16 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
     for i in range(len(directions)):
         for j in range(i + 1, len(directions)):
             angle = float(angle_between_deg(directions[i], directions[j]))
-            # Seen by the data: their intensities trade one for one in every channel. The fitted angle alone misses
-            # lights 1 degree apart when the fit parks one of them a few degrees off at a small intensity.
+            # Seen by the data: their intensities trade one for one in every channel. The fitted angle alone
+            # misses lights 1 degree apart when the fit parks one of them a few degrees off at a small
+            # intensity.
             rho = _intensity_correlation(names, correlation, i, j)
             if angle < _COINCIDENT_DEG or rho < -_HIGH_CORRELATION:
-                flags.append(f"lights[{i}] and lights[{j}] nearly coincide ({angle:.2f} deg apart in the fit, "
-                             f"intensities correlated {rho:+.3f}): only their combined intensity is constrained, "
-                             "not the split")
-                explained.update(name for name in names if name.startswith((f"lights[{i}].", f"lights[{j}].")))
+                flags.append(f"lights[{i}] and lights[{j}] nearly coincide ({angle:.2f} deg apart in the "
+                             f"fit, intensities correlated {rho:+.3f}): only their combined intensity is "
+                             "constrained, not the split")
+                explained.update(name for name in names
+                                 if name.startswith((f"lights[{i}].", f"lights[{j}].")))
     if free.shininess:
         k = names.index("material.shininess")
         relative = std[k] / max(values[k], 1e-12)
@@ -164,7 +168,8 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         for j in range(i + 1, p):
             if constrained[i] and constrained[j] and abs(correlation[i, j]) > _HIGH_CORRELATION \
                     and names[i] not in explained and names[j] not in explained:
-                flags.append(f"{names[i]} and {names[j]} are almost fully correlated (rho = {correlation[i, j]:+.3f}):"
+                flags.append(f"{names[i]} and {names[j]} are almost fully correlated "
+                             f"(rho = {correlation[i, j]:+.3f}):"
                              " only a combination of them is constrained")
     if noise_known and reduced_chi2 > _BAD_REDUCED_CHI2:
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
@@ -230,9 +235,11 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     for solutions found by other means (tests, Monte-Carlo studies)."""
     numbers = jax.device_get(_assess_jit(problem, free, rig, material, dataclasses.replace(
         options, record_history=False)))
-    numbers = dict(numbers, status=status_index, steps=steps, starts=starts, center=np.asarray(problem.center))
+    numbers = dict(numbers, status=status_index, steps=steps, starts=starts,
+                   center=np.asarray(problem.center))
     result = result_from_output(numbers, free, options=dataclasses.replace(options, record_history=False),
-                                noise_known=problem.noise_known, precision=str(np.dtype(problem.observed.dtype)),
+                                noise_known=problem.noise_known,
+                                precision=str(np.dtype(problem.observed.dtype)),
                                 time_s=time.perf_counter() - start_time)
     return dataclasses.replace(result, history=history) if history is not None else result
 
@@ -260,7 +267,8 @@ def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     rig, material = param.unpack(param.zeros())
     if noise_values is not None:
         noise = NoiseParameters(*noise_values, srgb=srgb)
-        problem = problem.with_weights(noise.weights(model_values(problem, rig, material)) * problem.valid[:, None])
+        problem = problem.with_weights(noise.weights(model_values(problem, rig, material))
+                                       * problem.valid[:, None])
     _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
     covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
     _, factor = natural_units(rig, material, free, problem.length_scale)

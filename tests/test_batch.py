@@ -41,7 +41,8 @@ def problems():
         sigma = 0.01 * float(clean.max())
         photo = np.clip(clean + rng.normal(0.0, sigma, clean.shape), 0.0, 1.0).astype(np.float32)
         noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
-        problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(cam, photo)], effects, lf.Sensor(), noise)
+        problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(cam, photo)], effects, lf.Sensor(),
+                                      noise)
         out.append(problem)
         truths.append(direction)
     return out, free, truths
@@ -80,7 +81,8 @@ def test_padding_pixels_carry_no_weight(problems):
 
 
 def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
-    """In a batch of captures, one whose photo is corrupt (NaN) reports an error in its place; the others fit."""
+    """In a batch of captures, one whose photo is corrupt (NaN) reports an error in its place; the others
+    fit."""
     from data_synth.suite import get_spec, write_spec
     from lightfit.capture import read_capture
 
@@ -121,11 +123,13 @@ SHARDED_SCRIPT = textwrap.dedent("""
         clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=rig), cam))
         photo = np.clip(clean + rng.normal(0, 0.01, clean.shape), 0, 1).astype(np.float32)
         noise = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
-        problems.append(lf.build_problem(mesh, material, [lf.Observation(cam, photo)], effects, lf.Sensor(), noise)[0])
+        problems.append(lf.build_problem(mesh, material, [lf.Observation(cam, photo)], effects, lf.Sensor(),
+                                         noise)[0])
     out = {}
     for label, devices in (("sharded", jax.devices()), ("single", jax.devices()[:1])):
         results, stats = fit_batch(problems, free, devices=devices)
-        out[label] = {"values": [r.values.tolist() for r in results], "std": [r.std.tolist() for r in results],
+        out[label] = {"values": [r.values.tolist() for r in results],
+                      "std": [r.std.tolist() for r in results],
                       "devices": stats.devices, "status": [r.status for r in results]}
     json.dump(out, sys.stdout)
 """)
@@ -139,8 +143,8 @@ def test_sharded_batch_equals_single_device():
     cross-device predicates."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
-                               timeout=600)
+    completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True,
+                               text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-3000:]
     import json
 

@@ -55,11 +55,13 @@ JACOBIAN_CASES = {
     "phong": (PHONG, TRUTH, "pixel", False),
     "blinn-free-scales": (PHONG, TRUTH, "pixel", True),
     "point+directional": (PHONG, lf.LightRig([lf.DirectionalLight(DIRECTION, 0.6),
-                                               lf.PointLight((-1.6, 1.2, 1.8), 4.0, attenuation=(0.2, 0.1, 1.0))],
+                                               lf.PointLight((-1.6, 1.2, 1.8), 4.0,
+                                                             attenuation=(0.2, 0.1, 1.0))],
                                               lf.AmbientLight(0.03)), "pixel", False),
     "area": (lf.Material(ka=1.0, kd=0.7, ks=0.2, shininess=12.0),
              lf.LightRig([lf.AreaLight(center=(1.5, 1.5, 2.5), intensity=6.0, normal=(-1.5, -1.5, -2.5),
-                                       size=(0.8, 0.8), samples_per_side=2)], lf.AmbientLight(0.03)), "pixel", False),
+                                       size=(0.8, 0.8), samples_per_side=2)], lf.AmbientLight(0.03)),
+             "pixel", False),
     "vertex": (PHONG, TRUTH, "vertex", False),
 }
 
@@ -143,7 +145,8 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
     assert all(result.success for *_, result in fits)
     first, second, third = fits[0][2], fits[1][2], fits[2][2]
     assert first > 0 and second == 0 and third == 0, [f[2] for f in fits]
-    assert fits[4][2] == 0 and fits[5][2] == 0, [f[2] for f in fits]  # with history: compiled once, at fits[3]
+    # with history: compiled once, at fits[3]
+    assert fits[4][2] == 0 and fits[5][2] == 0, [f[2] for f in fits]
     assert fits[4][3].history is not None and len(fits[4][3].history) >= 2
 
 
@@ -174,7 +177,8 @@ def test_fixed_zero_ambient_without_a_guess(sphere):
     matte = lf.Material(ka=1.0, kd=0.7, ks=0.0)
     rig = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.0))
     observation, noise = photograph(sphere, matte, rig, camera(48), seed=10)
-    result = lf.fit_observations(sphere, matte, [observation], kinds=("directional",), noise=noise, ambient=False)
+    result = lf.fit_observations(sphere, matte, [observation], kinds=("directional",), noise=noise,
+                                 ambient=False)
     assert result.success, result.status
     assert "ambient.intensity.r" not in result.names
     angle = float(lf.angle_between_deg(result.rig.lights[0].direction, DIRECTION))
@@ -191,7 +195,8 @@ def test_every_path_keeps_the_capture_light_templates(tmp_path):
 
     folder = tmp_path / "capture"
     write_spec(get_spec("easy_sphere").replace(size=32), folder)
-    capture = dataclasses.replace(read_capture(folder), rig_spec=(LightSpec("area", None, samples_per_side=2),))
+    capture = dataclasses.replace(read_capture(folder),
+                                  rig_spec=(LightSpec("area", None, samples_per_side=2),))
     options = lf.FitOptions(n_candidates=8, max_steps=20)
     single = lf.fit(capture, options=options)
     per_image = lf.fit(capture, options=options, per_image=True)
@@ -209,7 +214,8 @@ def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
     mesh = lf.Mesh.from_arrays(np.asarray(sphere.vertices, np.float64), np.asarray(sphere.faces),
                                vertex_normals=np.asarray(sphere.vertex_normals, np.float64))
     material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.3, shininess=32.0)
-    truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))], lf.AmbientLight((0.05, 0.06, 0.07)))
+    truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))],
+                        lf.AmbientLight((0.05, 0.06, 0.07)))
     observation, noise = photograph(mesh, material, truth, camera(48), seed=11)
     effects, free, _ = prepare(mesh, material, kinds=("directional",))
     problem, _ = lf.build_problem(mesh, material, [observation], effects, lf.Sensor(), noise)
@@ -223,10 +229,12 @@ def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
 
     gradient = jax.jit(jax.grad(fitted))(problem.observed)
     rng = np.random.default_rng(12)
-    direction = jnp.asarray(rng.normal(0.0, noise.read_sigma, problem.observed.shape)) * problem.valid[:, None]
+    direction = jnp.asarray(rng.normal(0.0, noise.read_sigma,
+                                       problem.observed.shape)) * problem.valid[:, None]
     step = 0.5
     value = jax.jit(fitted)
-    central = (value(problem.observed + step * direction) - value(problem.observed - step * direction)) / (2 * step)
+    central = (value(problem.observed + step * direction)
+               - value(problem.observed - step * direction)) / (2 * step)
     analytic = float(jnp.sum(gradient * direction))
     assert abs(float(central)) > 1e-6  # the perturbation moves the fit: the comparison is not 0 == 0
     assert analytic == pytest.approx(float(central), rel=2e-3)
@@ -238,7 +246,8 @@ import json, sys
 import jax
 events = {"hits": 0, "compiled": []}
 jax.monitoring.register_event_listener(
-    lambda event, **kw: events.__setitem__("hits", events["hits"] + (event == "/jax/compilation_cache/cache_hits")))
+    lambda event, **kw: events.__setitem__("hits",
+                                           events["hits"] + (event == "/jax/compilation_cache/cache_hits")))
 jax.monitoring.register_event_duration_secs_listener(
     lambda event, duration, **kw: events["compiled"].append(kw.get("fun_name", "?"))
     if event == "/jax/core/compile/backend_compile_duration" else None)
@@ -262,7 +271,8 @@ def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
                JAX_PLATFORMS="cpu")
     runs = []
     for attempt in range(2):
-        completed = subprocess.run([sys.executable, "-c", CACHE_SCRIPT, str(root / "examples" / "sphere_1light"),
+        completed = subprocess.run([sys.executable, "-c", CACHE_SCRIPT,
+                                    str(root / "examples" / "sphere_1light"),
                                     str(tmp_path / f"out{attempt}"), str(tmp_path / "cache")],
                                    env=env, capture_output=True, text=True, timeout=600)
         assert completed.returncode == 0, completed.stderr[-3000:]

@@ -53,7 +53,8 @@ def photograph(mesh, material, rig, cameras, noise_fraction, seed=0):
     rng = np.random.default_rng(seed)
     photos = [np.clip(img + rng.normal(0.0, sigma, img.shape), 0.0, 1.0).astype(np.float32) for img in clean]
     noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
-    return [lf.Observation(cam, photo, name=f"view{i}") for i, (cam, photo) in enumerate(zip(cameras, photos))], noise
+    return [lf.Observation(cam, photo, name=f"view{i}")
+            for i, (cam, photo) in enumerate(zip(cameras, photos))], noise
 
 
 PHONG = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.3, shininess=32.0)
@@ -63,7 +64,8 @@ DIRECTION = unit([0.45, 0.55, 0.8])
 def test_single_directional_light_recovered_from_default_init(sphere):
     """1 directional + ambient + Phong (n = 32), 128^2, sigma = 1% of peak: direction error < 0.1 deg,
     intensities < 1% relative, n < 3% relative, starting from the closed-form initialization."""
-    truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))], lf.AmbientLight((0.05, 0.06, 0.07)))
+    truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))],
+                        lf.AmbientLight((0.05, 0.06, 0.07)))
     observations, noise = photograph(sphere, PHONG, truth, [camera(128)], 0.01)
     start_material = lf.Material(ka=1.0, kd=PHONG.kd, ks=0.3, shininess=10.0)  # n starts far from the truth
     result = lf.fit_observations(sphere, start_material, observations, kinds=("directional",), noise=noise)
@@ -152,7 +154,8 @@ JACOBIAN_CASES = {
                                  lf.AmbientLight(0.03)), "pixel"),
     "area": (lf.Material(ka=1.0, kd=0.7, ks=0.0),
              lf.LightRig([lf.AreaLight(center=(1.5, 1.5, 2.5), intensity=6.0, normal=(-1.5, -1.5, -2.5),
-                                       size=(0.8, 0.8), samples_per_side=2)], lf.AmbientLight(0.03)), "pixel"),
+                                       size=(0.8, 0.8), samples_per_side=2)], lf.AmbientLight(0.03)),
+             "pixel"),
     "vertex": (lf.Material(ka=1.0, kd=0.7, ks=0.0), lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)],
                                                                   lf.AmbientLight(0.05)), "vertex"),
 }
@@ -225,7 +228,8 @@ def test_robust_loss_resists_unmodelled_shadow(sphere):
     robust = lf.fit_observations(sphere, PHONG, shadowed, kinds=("directional",), noise=noise,
                                  options=FitOptions(robust="huber"))
     assert robust.success
-    assert angle_deg(robust.rig.lights[0].direction, DIRECTION) < angle_deg(plain.rig.lights[0].direction, DIRECTION)
+    assert angle_deg(robust.rig.lights[0].direction, DIRECTION) < angle_deg(plain.rig.lights[0].direction,
+                                                                            DIRECTION)
     assert any("reduced chi-square" in text for text in plain.flags)  # the report says the model misfits
 
 
