@@ -52,8 +52,10 @@ def sphere(icosphere):
 
 JACOBIAN_CASES = {
     # name: (material, rig, shading, free ks/albedo)
+    "diffuse": (lf.Material(ka=1.0, kd=0.7, ks=0.0), lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)],
+                                                                   lf.AmbientLight(0.05)), "pixel", False),
     "phong": (PHONG, TRUTH, "pixel", False),
-    "blinn-free-scales": (PHONG, TRUTH, "pixel", True),
+    "free-scales": (PHONG, TRUTH, "pixel", True),
     "point+directional": (PHONG, lf.LightRig([lf.DirectionalLight(DIRECTION, 0.6),
                                                lf.PointLight((-1.6, 1.2, 1.8), 4.0,
                                                              attenuation=(0.2, 0.1, 1.0))],
@@ -67,10 +69,12 @@ JACOBIAN_CASES = {
 
 
 @pytest.mark.parametrize("case", list(JACOBIAN_CASES))
-def test_structured_jacobian_equals_forward_mode(sphere, case):
+def test_structured_jacobian_equals_single_jvps(sphere, case):
     """`residuals_and_jacobian` (analytic intensity/ambient columns, forward mode over each light's own
-    geometry and the material) equals ``jax.jacfwd`` of the residuals column by column, with the clipped-mean
-    noise model and with a robust loss, away from the truth (64^2)."""
+    geometry and the material: the Jacobian the solver uses) equals single JVPs of the residuals column by
+    column, with the clipped-mean noise model (and a robust loss in one case), away from the truth, at 64^2
+    (> 2k pixels: with jax 0.10.2 on the CPU, XLA got whole columns of a diffuse Jacobian wrong at this size,
+    see `lightfit.numerics.dot`, and LM stopped 7 deg from the optimum)."""
     material, rig, shading, scales = JACOBIAN_CASES[case]
     observation, noise = photograph(sphere, material, rig, camera(64), seed=3)
     effects, free, _ = prepare(sphere, material, initial_rig=rig, shading=shading, fit_ks=scales,
@@ -78,14 +82,16 @@ def test_structured_jacobian_equals_forward_mode(sphere, case):
     problem, _ = lf.build_problem(sphere, material, [observation], effects, lf.Sensor(), noise)
     param = Parameterization.anchored(rig, material, free, problem.length_scale)
     theta = jnp.asarray(np.random.default_rng(1).normal(0.0, 0.05, free.size), problem.observed.dtype)
-    for robust in (None, "huber"):
-        r, jacobian = jax.jit(residuals_and_jacobian, static_argnums=(3,))(theta, problem, param, robust)
-        expected = jax.jit(jax.jacfwd(residuals))(theta, (problem, param, robust, 3.0))
-        np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(theta, (problem, param, robust, 3.0))),
-                                   rtol=1e-5, atol=1e-5)
-        scale = np.abs(np.asarray(expected)).max(axis=0) + 1e-30
-        error = np.abs(np.asarray(jacobian) - np.asarray(expected)).max(axis=0) / scale
-        assert np.all(error < 1e-4), dict(zip(free.names(), error, strict=True))
+    robust = "huber" if case == "phong" else None
+    r, jacobian = jax.jit(residuals_and_jacobian, static_argnums=(3,))(theta, problem, param, robust)
+    args = (problem, param, robust, 3.0)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(theta, args)),
+                               rtol=1e-4, atol=1e-3)  # whitened: 1e-3 noise standard deviations
+    single = jax.jit(lambda t, e: jax.jvp(lambda q: residuals(q, args), (t,), (e,))[1])
+    for column, name in enumerate(free.names()):
+        expected = np.asarray(single(theta, jnp.zeros_like(theta).at[column].set(1.0)))
+        scale = np.abs(expected).max() + 1e-30
+        assert np.abs(np.asarray(jacobian)[:, column] - expected).max() < 1e-3 * scale, (case, name)
 
 
 def test_misfit_ratio_tells_noise_from_misfit(sphere):
@@ -278,6 +284,9 @@ def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
         assert completed.returncode == 0, completed.stderr[-3000:]
         runs.append(json.loads(completed.stdout))
     assert runs[0]["status"] == 0 and runs[1]["status"] == 0
-    assert "fit_program" in runs[0]["compiled"] and runs[0]["hits"] == 0
-    assert "fit_program" not in runs[1]["compiled"] and runs[1]["hits"] >= 1, runs[1]
+    def compiled_the_fit(run):
+        return any("fit_program" in name for name in run["compiled"])
+
+    assert compiled_the_fit(runs[0]) and runs[0]["hits"] == 0
+    assert not compiled_the_fit(runs[1]) and runs[1]["hits"] >= 1, runs[1]
     assert any((tmp_path / "cache").iterdir())

@@ -145,43 +145,6 @@ def test_diffuse_only_scene_holds_shininess(sphere):
     assert "shininess" in lf.fit_report(result)
 
 
-JACOBIAN_CASES = {
-    # name: (material, rig, shading)
-    "diffuse": (lf.Material(ka=1.0, kd=0.7, ks=0.0), lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)],
-                                                                   lf.AmbientLight(0.05)), "pixel"),
-    "phong": (PHONG, lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.05)), "pixel"),
-    "point": (PHONG, lf.LightRig([lf.DirectionalLight(DIRECTION, 0.6), lf.PointLight((-1.6, 1.2, 1.8), 4.0)],
-                                 lf.AmbientLight(0.03)), "pixel"),
-    "area": (lf.Material(ka=1.0, kd=0.7, ks=0.0),
-             lf.LightRig([lf.AreaLight(center=(1.5, 1.5, 2.5), intensity=6.0, normal=(-1.5, -1.5, -2.5),
-                                       size=(0.8, 0.8), samples_per_side=2)], lf.AmbientLight(0.03)),
-             "pixel"),
-    "vertex": (lf.Material(ka=1.0, kd=0.7, ks=0.0), lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)],
-                                                                  lf.AmbientLight(0.05)), "vertex"),
-}
-
-
-@pytest.mark.parametrize("case", list(JACOBIAN_CASES))
-def test_solver_jacobian_matches_single_jvps(sphere, case):
-    """The Jacobian the solver uses (``jit(jacfwd)`` of the whitened residuals, see `lightfit.fit`) equals the
-    per-parameter JVPs column by column, at 128^2 (~7k foreground pixels), away from the truth. With
-    jax 0.10.2 on the CPU, XLA got whole columns of the diffuse-only Jacobian wrong at this size (see
-    `lightfit.numerics.dot`) and LM stopped 7 deg from the optimum."""
-    material, truth, shading = JACOBIAN_CASES[case]
-    observations, noise = photograph(sphere, material, truth, [camera(128)], 0.01, seed=11)
-    effects, free, _ = prepare(sphere, material, initial_rig=truth, shading=shading)
-    problem, _ = lf.build_problem(sphere, material, observations, effects, lf.Sensor(), noise)
-    param = Parameterization.anchored(truth, material, free, problem.length_scale)
-    args = (problem, param, None, 3.0)
-    theta = jnp.asarray(np.random.default_rng(0).normal(0.0, 0.05, free.size), problem.observed.dtype)
-    jacobian = np.asarray(jax.jit(jax.jacfwd(lf.problem.residuals))(theta, args))
-    single = jax.jit(lambda t, e: jax.jvp(lambda q: lf.problem.residuals(q, args), (t,), (e,))[1])
-    for column in range(free.size):
-        expected = np.asarray(single(theta, jnp.zeros_like(theta).at[column].set(1.0)))
-        scale = np.abs(expected).max() + 1e-30
-        assert np.abs(jacobian[:, column] - expected).max() < 1e-3 * scale, (case, free.names[column])
-
-
 def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
     """ks = 0, 128^2, sigma = 1% of peak, a start 10 deg off with intensities x1.25 and ambient / 1.25:
     one LM solve ends converged within 0.05 deg of the truth (it stopped at 7 deg with the miscompiled
