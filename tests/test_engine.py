@@ -134,8 +134,12 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
     cam = camera(64)
     small = lf.Mesh.from_arrays(np.asarray(sphere.vertices), np.asarray(sphere.faces),
                                 vertex_normals=np.asarray(sphere.vertex_normals))
-    large = lf.Mesh.from_arrays(1.06 * np.asarray(sphere.vertices), np.asarray(sphere.faces),
+    large = lf.Mesh.from_arrays(1.03 * np.asarray(sphere.vertices), np.asarray(sphere.faces),
                                 vertex_normals=np.asarray(sphere.vertex_normals))
+    effects, _, _ = prepare(small, PHONG, kinds=("directional",))
+    sizes = [lf.build_problem(mesh, PHONG, [photograph(mesh, PHONG, TRUTH, cam)[0]], effects, lf.Sensor())[0]
+             for mesh in (small, large)]
+    assert sizes[0].num_used < sizes[1].num_used and sizes[0].num_pixels == sizes[1].num_pixels  # same bucket
     fits = []
     for options in (lf.FitOptions(), lf.FitOptions(record_history=True)):
         for mesh, seed in ((small, 6), (large, 7), (small, 8)):
@@ -144,10 +148,6 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
             result = lf.fit_observations(mesh, PHONG, [observation], kinds=("directional",), noise=noise,
                                          options=options)
             fits.append((options.record_history, mesh is large, len(_COMPILES) - before, result))
-    effects, _, _ = prepare(small, PHONG, kinds=("directional",))
-    sizes = [lf.build_problem(mesh, PHONG, [photograph(mesh, PHONG, TRUTH, cam)[0]], effects, lf.Sensor())[0]
-             for mesh in (small, large)]
-    assert sizes[0].num_used < sizes[1].num_used and sizes[0].num_pixels == sizes[1].num_pixels  # same bucket
     assert all(result.success for *_, result in fits)
     first, second, third = fits[0][2], fits[1][2], fits[2][2]
     assert first > 0 and second == 0 and third == 0, [f[2] for f in fits]
