@@ -20,8 +20,8 @@ from pathlib import Path
 
 CACHE_ENV = "LIGHTFIT_CACHE_DIR"
 _OFF = {"", "off", "none", "0", "false", "no"}
-# Programs that compile faster than this are not worth a disk entry (small eager ops).
-_MIN_COMPILE_SECONDS = 0.5
+# Every program is kept: a fit's many small ones (rasterizer, compaction, eager ops) add up to seconds.
+_MIN_COMPILE_SECONDS = 0.0
 
 
 def default_cache_dir() -> Path | None:

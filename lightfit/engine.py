@@ -4,8 +4,9 @@ needs.
 What runs on the device, for each member of a batch (a single fit is a batch of one):
 
 1. **Starts.** Closed-form candidate geometries (`lightfit.init`) crossed with a few shininess values, each
-   scored exactly with closed-form intensities; a user's initial rig, when given, is always the first start.
-   The ``n_starts`` best are kept.
+   scored exactly with closed-form intensities on an even subset of at most ~4096 pixels
+   (`scoring_subset`); a user's initial rig, when given, is always the first start. The ``n_starts`` best
+   are kept.
 2. **Search.** The best start is solved (optimistix least squares, Jacobi-scaled, structured Jacobian:
    `lightfit.problem.residuals_and_jacobian`). Further starts are solved, one at a time, only while the best
    solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit``. With a noise
@@ -373,10 +374,35 @@ def _shininess_materials(problem: Problem, free: FreeParameters) -> tuple[Materi
     return eqx.tree_at(lambda m: m.shininess, stacked, shininess), distinct
 
 
+# Candidates are scored on at most about this many pixels (an even stride through the problem's rows): ranking
+# geometries needs far fewer pixels than the final fit, and the cost of scoring stops growing with the image.
+SCORING_PIXELS = 4096
+
+
+def scoring_subset(problem: Problem, pixels: int = SCORING_PIXELS) -> Problem:
+    """Every ``k``-th row of ``problem`` (static ``k``, so at most ~``pixels`` rows) for scoring starts."""
+    stride = max(1, -(-problem.num_pixels // pixels))
+    if stride == 1:
+        return problem
+    rows = problem.num_pixels
+
+    def every(x):
+        return x[::stride] if getattr(x, "ndim", 0) and x.shape[0] == rows else x
+
+    gbuffer = problem.gbuffer
+    per_pixel = (gbuffer.mask, gbuffer.depth, gbuffer.triangle_id, gbuffer.barycentrics, gbuffer.vertex_ids,
+                 gbuffer.front_facing, gbuffer.surface, problem.observed, problem.weights, problem.valid,
+                 problem.view_index)
+    return eqx.tree_at(lambda p: (p.gbuffer.mask, p.gbuffer.depth, p.gbuffer.triangle_id, p.gbuffer.barycentrics,
+                                  p.gbuffer.vertex_ids, p.gbuffer.front_facing, p.gbuffer.surface, p.observed,
+                                  p.weights, p.valid, p.view_index),
+                       problem, jax.tree_util.tree_map(every, per_pixel))
+
+
 def _starts(member: EngineInput, free: FreeParameters, options: FitOptions):
-    """The ``n_starts`` best (rig, material) starts, stacked, and their closed-form costs (module docstring,
-    step 1)."""
-    problem, template = member.problem, member.template
+    """The ``n_starts`` best (rig, material) starts, stacked, and their closed-form costs on the scoring
+    subset of pixels (module docstring, step 1)."""
+    problem, template = scoring_subset(member.problem), member.template
     materials, distinct = _shininess_materials(problem, free)
     candidates = initial.candidate_rigs(problem, template, options.n_candidates, options.seed)
     rigs = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template,
