@@ -33,7 +33,7 @@ timed). Timings:
 * ``full_s``: median of ``--repeats`` full fits after it: rasterize + compact + closed-form init + multi-start
   solve + re-weighted solve + covariance (`lightfit.fit_observations`);
 * ``build_s`` (rasterize + compact), ``init_s`` (closed-form candidates scored), ``solve_s``
-  (`lightfit.fit.solve_batch` alone, from the same starts, already compiled): medians, each ended with
+  (`lightfit.engine.solve_starts` alone, from the same starts, already compiled): medians, each ended with
   ``jax.block_until_ready``; ``rest_s = full_s - build_s - init_s - solve_s`` is the re-weighted solve, the
   covariance and host work.
 
@@ -61,7 +61,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import lightfit  # noqa: E402
-from lightfit.fit import solve_batch  # noqa: E402
+from lightfit.engine import solve_starts  # noqa: E402
 
 KNOBS = (
     "resolution",
@@ -179,10 +179,11 @@ class Runner:
         init, starts = C.time_call(lambda: C.fit_starts(problem, free, options, capture.guess,
                                                         templates=capture.rig.lights), self.repeats)
         params = C.anchors(starts, free, problem.length_scale)
-        solve, out = C.time_call(lambda: solve_batch(problem, params, options), self.repeats)
+        solve, out = C.time_call(lambda: solve_starts(problem, params, options), self.repeats)
         _, _, solve_status, _, solve_steps = C.best_solution(out)
         rtol, atol = options.tolerances(problem.observed.dtype)
-        row = {"source": capture.source, "pixels": problem.num_pixels, "rtol": rtol, "atol": atol,
+        row = {"source": capture.source, "pixels": problem.num_used, "bucket": problem.num_pixels,
+               "rtol": rtol, "atol": atol,
                "status": result.status, "success": result.success, "steps": result.steps,
                "solve_status": lightfit.result.status_text(solve_status)[0], "solve_steps": solve_steps,
                "full_first_s": full.first_s, "full_s": full.median_s, "compile_s": full.compile_s,
@@ -440,7 +441,8 @@ def write_report(rows, path: Path, machine: dict, png_path) -> Path:
             (
                 "`full fit s`: median steady-state time of the whole fit (rasterize + compact + closed-form "
                 "init + multi-start solve + re-weighted solve + covariance); `compile s`: first call minus "
-                "that; `raster s`, `init s`, `solve s`: the steps alone (solve = `lightfit.fit.solve_batch` "
+                "that; `raster s`, `init s`, `solve s`: the steps alone (solve = "
+                "`lightfit.engine.solve_starts` "
                 "from the same starts); `dir err deg`: largest angle between fitted and true light "
                 "directions (from the object center for point/area lights); `err/CRB`: RMS over all fitted "
                 "entries of error / Cramér–Rao bound at the truth (≈ 1 for an efficient fit; all pixels, "

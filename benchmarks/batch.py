@@ -3,7 +3,7 @@
 Each member is an independent 64x64 capture of a sphere (icosphere, 1280 faces) under one directional light
 + ambient + Phong (n = 32) with 1% read noise; light directions differ per member so the vmapped while-loop
 sees members of different difficulty. Members start from a perturbed truth (about 10 deg and 20% off), so the
-timing is the batched nonlinear solve (`lightfit.batch.solve_many`) — the closed-form init runs per member on
+timing is the batched nonlinear solve (`lightfit.engine.solve_many`) — the closed-form init runs per member on
 the host and is reported separately.
 
     PYTHONPATH=. python benchmarks/batch.py [--quick] [--out benchmarks/results] [--sizes 1,16,256]
@@ -41,8 +41,8 @@ from benchmarks.common import (  # noqa: E402
     write_csv,
     write_markdown,
 )
-from lightfit.batch import batch_sharding, pad_pixels, shard_batch, solve_many  # noqa: E402
-from lightfit.fit import FitOptions, prepare  # noqa: E402
+from lightfit.engine import solve_many  # noqa: E402
+from lightfit.fitting import FitOptions, prepare  # noqa: E402
 from lightfit.params import Parameterization  # noqa: E402
 from lightfit.problem import model_values  # noqa: E402
 
@@ -50,9 +50,16 @@ SIZE = 64
 MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
 
 
-def members(count: int, seed: int = 0, bucket: int | None = 1024):
-    """A stacked batch of ``count`` problems (pixel axis padded to ``bucket``) and their perturbed-truth
-    anchors, built with vmap (one rasterization; per-member light directions and noise)."""
+def unpadded(problem):
+    """``problem`` cut to its real pixels (no bucket padding): every leaf with the pixel axis first."""
+    rows, used = problem.num_pixels, problem.num_used
+    return jax.tree_util.tree_map(lambda x: x[:used] if jnp.ndim(x) and x.shape[0] == rows else x, problem)
+
+
+def members(count: int, seed: int = 0, bucket: bool = True):
+    """A stacked batch of ``count`` problems (pixel axis padded to `lightfit.problem.pixel_bucket`, as
+    `build_problem` does, or cut to the real pixels) and their perturbed-truth anchors, built with vmap (one
+    rasterization; per-member light directions and noise)."""
     vertices, faces = icosphere(3)
     mesh = lf.Mesh.from_arrays(vertices, faces)
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=SIZE, height=SIZE, fov_y_degrees=45)
@@ -61,9 +68,9 @@ def members(count: int, seed: int = 0, bucket: int | None = 1024):
     base, _ = lf.build_problem(
         mesh, MATERIAL, [blank], effects, lf.Sensor(), lf.NoiseModel(0.0, 0.01, 32, False)
     )
-    pixels = base.num_pixels
-    if bucket:
-        base = pad_pixels(base, -(-pixels // bucket) * bucket)
+    pixels = base.num_used
+    if not bucket:
+        base = unpadded(base)
     rng = np.random.default_rng(seed)
     directions = rng.normal(size=(count, 3))
     directions[:, 2] = np.abs(directions[:, 2]) + 1.0
@@ -76,7 +83,7 @@ def members(count: int, seed: int = 0, bucket: int | None = 1024):
 
     def one(direction, noise_draw, start, intensity, ambient):
         truth = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
-        observed = jnp.clip(model_values(base, truth, MATERIAL) + noise_draw, 0.0, 1.0)
+        observed = jnp.clip(model_values(base, truth, MATERIAL) + noise_draw, 0.0, 1.0) * base.valid[:, None]
         guess = lf.LightRig([lf.DirectionalLight(start, intensity)], lf.AmbientLight(ambient))
         return base.with_observed(observed), Parameterization.anchored(
             guess, MATERIAL, free, base.length_scale
@@ -93,9 +100,12 @@ def take(tree, count: int):
 def time_batch(problems, anchors, options, repeats: int):
     """``problems``/``anchors``: stacked batches."""
     size = int(problems.observed.shape[0])
-    sharding = batch_sharding(size, jax.local_devices())
-    stacked_problems = shard_batch(problems, sharding)
-    stacked_anchors = shard_batch(anchors, sharding)
+    devices = jax.local_devices()
+    if len(devices) > 1 and size % len(devices) == 0:  # as lightfit.engine.fit_on_devices shards a batch
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        problems, anchors = jax.device_put((problems, anchors), sharding)
+    stacked_problems, stacked_anchors = problems, anchors
     start = time.perf_counter()
     out = jax.block_until_ready(solve_many(stacked_problems, stacked_anchors, options))
     compile_s = time.perf_counter() - start
@@ -143,20 +153,20 @@ def main(argv=None) -> int:
                      "compile_s": compile_s, "steady_s": steady_s, "fits_per_s": size / steady_s,
                      "steps_median": float(np.median(steps)), "steps_max": int(steps.max()),
                      "converged": float(np.mean(status == 0)), "bytes_per_member": member_bytes,
-                     "padding": "bucket-1024"})
+                     "padding": "bucket"})
         print(f"batch {size:6d}: compile {compile_s:7.2f} s, steady {steady_s * 1e3:9.2f} ms, "
               f"{size / steady_s:10.1f} fits/s, steps median {np.median(steps):.0f} max {steps.max()}, "
               f"converged {np.mean(status == 0):.2f}", flush=True)
-    # Padding cost at the largest size: exact pixel count vs the 1024-pixel bucket.
+    # Padding cost at the largest size: exact pixel count vs the pixel bucket.
     size = sizes[-1]
-    exact, exact_anchors, _ = members(size, bucket=None)
+    exact, exact_anchors, _ = members(size, bucket=False)
     compile_s, steady_s, steps, status, member_bytes = time_batch(exact, exact_anchors, options, args.repeats)
     rows.append({"batch": size, "devices": machine["devices"], "pixels": pixels, "compile_s": compile_s,
                  "steady_s": steady_s, "fits_per_s": size / steady_s, "steps_median": float(np.median(steps)),
                  "steps_max": int(steps.max()), "converged": float(np.mean(status == 0)),
                  "bytes_per_member": member_bytes, "padding": "none"})
     print(f"no padding, batch {size}: steady {steady_s * 1e3:.2f} ms, {size / steady_s:.1f} fits/s")
-    bucketed = [r for r in rows if r["padding"] == "bucket-1024" and r["batch"] > 1]
+    bucketed = [r for r in rows if r["padding"] == "bucket" and r["batch"] > 1]
     law = (
         power_law([r["batch"] for r in bucketed], [r["steady_s"] for r in bucketed])
         if len(bucketed) > 1
@@ -182,8 +192,8 @@ def main(argv=None) -> int:
     setup = (
         f"{pixels} foreground pixels per 64x64 member, one directional light + ambient + shininess "
         f"(9 parameters), LM (normal equations + Cholesky), float32, max {args.max_steps} steps, "
-        "from a perturbed truth. Padding `bucket-1024`: pixel axis padded to a multiple of 1024 "
-        "(what `fit_batch` does); `none`: exact."
+        "from a perturbed truth. Padding `bucket`: pixel axis padded to `lightfit.problem.pixel_bucket` "
+        "(what `build_problem` does for every fit); `none`: cut to the real pixels."
     )
     exponent = f"steady-state time ~ batch^{law.get('exponent', float('nan')):.3f} (bucketed rows, batch > 1)"
     md = write_markdown(output_path(args.out, "batch" + suffix, ".md"), "Batch fitting throughput", machine,

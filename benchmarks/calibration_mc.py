@@ -8,9 +8,9 @@
 For each configuration one clean photo is rendered with lightfit's forward model; ``--replicates`` noisy
 copies are drawn with `data_synth.noise` (the camera pipeline: shot, read, clip at 0 and 1, encode, quantize)
 and each is fitted by the default pipeline from scratch: closed-form candidates, the best one as the start
-(the batch path, `lightfit.batch.fit_batch`: every replicate's solve is one member of a single vmapped
-program), LM with Cholesky, re-weighting at the fitted model when there is shot noise, covariance and flags
-per replicate.
+(the batch path, `lightfit.fitting.fit_batch`: every replicate is one member of a single vmapped engine
+program, starts included), LM with Cholesky, re-weighting at the fitted model when there is shot noise,
+covariance and flags per replicate.
 
 Per fitted entry (direction tilts in degrees in the tangent plane at the true direction, intensities,
 positions, shininess):
@@ -46,8 +46,7 @@ from scipy import stats
 import lightfit as lf
 from data_synth.noise import apply_noise
 from data_synth.rigs import direction_at, unit
-from lightfit.batch import fit_batch
-from lightfit.fit import FitOptions, prepare
+from lightfit.fitting import FitOptions, fit_batch, prepare
 from lightfit.params import tangent_basis
 
 VIEW = unit((0.3, 0.35, 1.0))
@@ -197,10 +196,10 @@ def run_config(config: Config, replicates: int, seed: int) -> tuple[list[dict], 
         })
     summary = {
         "config": config.name, "description": config.description, "replicates": replicates,
-        "pixels": int(base.num_pixels), "converged": int(converged.sum()),
+        "pixels": int(base.num_used), "bucket": int(base.num_pixels), "converged": int(converged.sum()),
         "flagged": int(sum(bool(result.flags) for result in results)),
         "build_s": built - started, "fit_s": fitted - built, "batch_solve_s": batch_stats.solve_s,
-        "batch_assess_s": batch_stats.assess_s, "batch_init_s": batch_stats.init_s,
+        "batch_assess_s": batch_stats.assess_s, "padding_fraction": batch_stats.padding_fraction,
     }
     return rows, summary
 
@@ -237,8 +236,8 @@ def main(argv=None) -> None:
     sections.append(("Runs", markdown_table(summaries, [
         ("config", "config"), ("description", "what"), ("replicates", "replicates"), ("pixels", "pixels"),
         ("converged", "converged"), ("flagged", "with flags"), ("build_s", "synthesize + build s"),
-        ("fit_s", "fit s"), ("batch_init_s", "of which init s"), ("batch_solve_s", "vmapped solve s"),
-        ("batch_assess_s", "assess s")])))
+        ("fit_s", "fit s"), ("batch_solve_s", "engine s (starts, solves, covariance)"),
+        ("batch_assess_s", "host words s"), ("padding_fraction", "padding")])))
     for summary in summaries:
         rows = [row for row in all_rows if row["config"] == summary["config"]]
         worst_var = max(row["var_ratio"] for row in rows)

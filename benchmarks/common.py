@@ -11,8 +11,9 @@
   (it needs trimesh) and otherwise with the NumPy fallback here (icosphere / torus built in NumPy, rendered by
   lightfit's own forward model, the same noise model). The ``source`` column of every result says which.
 * **fitting pieces**: the effects and free parameters a fit derives (`effects_for`, `free_for`), the same
-  multi-start anchors `lightfit.fit_problem` solves from (`fit_starts`), a fixed perturbation of the truth
-  (`perturbed_start`), the best solution of a `lightfit.fit.solve_batch` (`best_solution`).
+  multi-start anchors `lightfit.fit_problem` solves from (`fit_starts`: the engine's own start construction,
+  `lightfit.engine._starts`, on `lightfit.fitting.engine_input`), a fixed perturbation of the truth
+  (`perturbed_start`), the best solution of a `lightfit.engine.solve_starts` (`best_solution`).
 * **accuracy** (`accuracy`): direction error (degrees), intensity / shininess / position relative errors, and
   the error in units of the Cramér–Rao bound.
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime as _dt
+import functools
 import inspect
 import math
 import os
@@ -46,9 +48,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import lightfit  # noqa: E402
-from lightfit import init as _initial  # noqa: E402
+from lightfit import engine as _engine  # noqa: E402
 from lightfit.effects import Effects  # noqa: E402
-from lightfit.fitting import free_parameters  # noqa: E402
+from lightfit.fitting import engine_input, free_parameters  # noqa: E402
 from lightfit.geometry import angle_between_deg  # noqa: E402
 from lightfit.scene import (  # noqa: E402
     AmbientLight,
@@ -722,21 +724,23 @@ def full_fit(capture: Capture, options, *, shading: str | None = None):
                                 templates=capture.rig.lights)
 
 
-def fit_starts(problem, free, options, material: Material, templates=None) -> list[tuple[LightRig, Material]]:
-    """The anchors `lightfit.fit_problem` solves from without a user guess: closed-form candidates scored with
-    closed-form intensities, crossed with shininess 8/64/512, the best ``options.n_starts`` kept.
-    (Mirrors fit_problem; if fit.py changes its start logic this should follow.)"""
-    materials = [material]
-    if free.shininess and problem.effects.specular:
-        for n in (8.0, 64.0, 512.0):
-            if abs(float(material.shininess) - n) > 0.25 * n:
-                materials.append(
-                    eqx.tree_at(lambda m: m.shininess, material, jnp.asarray(n, material.kd.dtype))
-                )
-    candidates = _initial.candidate_rigs(problem, free.kinds, count=options.n_candidates, seed=options.seed,
-                                         templates=templates)
-    return [(rig, mat) for rig, mat, _ in _initial.best_starts(problem, candidates, materials, free.ambient,
-                                                               options.n_starts)]
+def fit_starts(problem, free, options, material: Material | None = None, templates=None,
+               noise: NoiseModel | None = None) -> list[tuple[LightRig, Material]]:
+    """The anchors `lightfit.fit_problem` solves from without a user guess, from the engine's own start
+    construction (`lightfit.engine._starts`: closed-form candidates crossed with the shininess ladder, scored
+    with closed-form intensities, the ``options.n_starts`` best), on the same `lightfit.fitting.engine_input`
+    (`template_rig`-based template) a fit builds. ``material`` is ignored: the engine starts from the
+    problem's material (`build` gives it `Capture.guess`). Compiled once per structure and options."""
+    del material
+    member = engine_input(problem, free, templates=templates, noise=noise)
+    rigs, materials, _ = _engine_starts(member, free, options)
+    count = int(np.asarray(materials.shininess).shape[0])
+    return [(index(rigs, i), index(materials, i)) for i in range(count)]
+
+
+@functools.partial(jax.jit, static_argnames=("free", "options"))
+def _engine_starts(member, free, options):
+    return _engine._starts(member, free, options)
 
 
 def stack(trees):
@@ -748,12 +752,12 @@ def index(tree, i):
 
 
 def anchors(starts, free, length_scale):
-    """Stacked `lightfit.Parameterization` anchors for `lightfit.fit.solve_batch`."""
+    """Stacked `lightfit.Parameterization` anchors for `lightfit.engine.solve_starts`."""
     return stack([lightfit.Parameterization.anchored(rig, mat, free, length_scale) for rig, mat in starts])
 
 
 def best_solution(out) -> tuple[LightRig, Material, int, float, int]:
-    """From ``solve_batch``'s ``(params, theta, cost, status, steps)``: rig, material, status, cost, steps of
+    """From ``solve_starts``'s ``(params, theta, cost, status, steps)``: rig, material, status, cost, steps of
     the lowest-cost start."""
     params, theta, cost, status, steps = out
     cost = np.asarray(cost)

@@ -11,7 +11,7 @@ same compacted G-buffer pixels with the same noise-model weights, and are compar
   parameters; ``C_ref`` is the lowest final cost any method reached, and a method has *reached* the
   accuracy once its cost is within ``--delta-chi2`` (default 0.01) of it in chi-square, i.e. its parameters
   are within about 0.1 standard errors of the optimum;
-* ``lightfit-lm``: `lightfit.fit.solve_batch` (optimistix Levenberg–Marquardt, forward-mode Jacobian,
+* ``lightfit-lm``: `lightfit.engine.solve_starts` (optimistix Levenberg–Marquardt, forward-mode Jacobian,
   Jacobi-scaled), one start, steady-state time to convergence (an upper bound of its time to reach);
 * ``scipy-lm`` / ``scipy-trf``: `scipy.optimize.least_squares` (MINPACK LM / trust-region reflective,
   ``x_scale='jac'``) on a NumPy implementation of the same shader (directional/point + ambient + Phong) with
@@ -50,7 +50,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import lightfit  # noqa: E402
-from lightfit.fit import solve_batch  # noqa: E402
+from lightfit.engine import solve_starts  # noqa: E402
 from lightfit.problem import residuals  # noqa: E402
 from lightfit.scene import DirectionalLight, LightRig, Material, PointLight  # noqa: E402
 
@@ -63,17 +63,22 @@ PARTS = ("scipy", "optax", "opengl")
 class NumpyModel:
     """The Phong shader of `lightfit.shading` (directional and point lights, ambient, Phong or no specular)
     in float64 NumPy on the compacted G-buffer arrays of a `lightfit.Problem`, with the same
-    parameterization as `lightfit.Parameterization` anchored at ``rig``/``material`` (column scale 1)."""
+    parameterization as `lightfit.Parameterization` anchored at ``rig``/``material`` (column scale 1). Only
+    the problem's real pixels (``problem.valid``), not its bucket's padding rows."""
 
     def __init__(self, problem, free, rig: LightRig, material: Material):
         surface = problem.gbuffer.surface
+        valid = np.asarray(problem.valid)
 
         def f64(x):
             return np.asarray(x, np.float64)
 
-        self.position, self.normal = f64(surface.position), f64(surface.normal)
-        self.view, self.albedo = f64(surface.view_dir), f64(surface.albedo)
-        self.observed, self.weights = f64(problem.observed), f64(problem.weights)
+        def pixels(x):
+            return f64(x)[valid]
+
+        self.position, self.normal = pixels(surface.position), pixels(surface.normal)
+        self.view, self.albedo = pixels(surface.view_dir), pixels(surface.albedo)
+        self.observed, self.weights = pixels(problem.observed), pixels(problem.weights)
         self.exposure = float(problem.exposure)
         self.length_scale = float(problem.length_scale)
         self.specular = problem.effects.specular
@@ -304,17 +309,20 @@ def fit_peers(args, parts, machine) -> list[dict]:
         start_rig, start_material = param.unpack(param.zeros())  # floored / normalized, as every peer sees it
         model = NumpyModel(problem, free, start_rig, start_material)
         jax_r0 = np.asarray(residuals(param.zeros(), (problem, param, None, 3.0)), np.float64)
+        jax_r0 = jax_r0.reshape(-1, 3)[np.asarray(problem.valid)].reshape(-1)  # the real pixels
         shader_check = float(np.max(np.abs(model.residuals(np.zeros(model.size)) - jax_r0)))
         start_cost = model.cost(np.zeros(model.size))
         C.log(
-            f"[{name}] {problem.num_pixels} px, {free.size} parameters; NumPy vs JAX residual at the start: "
+            f"[{name}] {problem.num_used} px (bucket {problem.num_pixels}), {free.size} parameters; "
+            "NumPy vs JAX residual at the start: "
             f"max |diff| {shader_check:.2e} (whitened units); start cost {start_cost:.6g}"
         )
 
         def record(method, x_or_rig, time_s, **extra):
             rig, material = x_or_rig if isinstance(x_or_rig, tuple) else (None, None)
             x = model.x_of(rig, material) if rig is not None else x_or_rig  # noqa: B023 - called in this iteration
-            row = {"capture": name, "source": capture.source, "pixels": problem.num_pixels, "method": method,  # noqa: B023 - called in this iteration
+            row = {"capture": name, "source": capture.source, "pixels": problem.num_used,  # noqa: B023 - called in this iteration
+                   "bucket": problem.num_pixels, "method": method,  # noqa: B023 - called in this iteration
                    "time_s": time_s, "final_cost": model.cost(x), **extra}  # noqa: B023 - called in this iteration
             row["_x"] = x
             rows.append(row)
@@ -322,7 +330,7 @@ def fit_peers(args, parts, machine) -> list[dict]:
 
         # lightfit LM, one start (compile first, then steady-state)
         anchors = C.stack([param])
-        timing, out = C.time_call(lambda: solve_batch(problem, anchors, options), args.repeats)  # noqa: B023 - called in this iteration
+        timing, out = C.time_call(lambda: solve_starts(problem, anchors, options), args.repeats)  # noqa: B023 - called in this iteration
         rig, material, status, _, steps = C.best_solution(out)
         lm_row = record(
             "lightfit-lm",

@@ -4,7 +4,7 @@
     python benchmarks/scaling.py --quick       # tiny sweep (a couple of minutes on a CPU)
     python benchmarks/scaling.py --only pixels,batch --out DIR
 
-Every measurement is the solve alone (`lightfit.fit.solve_batch`, Levenberg–Marquardt + Cholesky, default
+Every measurement is the solve alone (`lightfit.engine.solve_starts`, Levenberg–Marquardt + Cholesky, default
 tolerances) from one fixed start near the truth (`common.perturbed_start`: directions turned 10 degrees,
 intensities x1.25, ambient /1.25, shininess x1.5), so that the closed-form init does not enter and every
 problem size starts equally far away. Steady state = median of ``--repeats`` calls after a first (compiling)
@@ -15,8 +15,8 @@ solver step is reported too, and power laws ``t = c x^k`` are fitted to both (le
   subsets of its pixels (`pixel_fraction`), so only ``P`` changes.
 * ``lights``: K directional lights (+ ambient, Phong) on the sphere; parameters grow as 5 K + 4.
 * ``batch``: B independent captures of the same shape (same mesh and camera, different random lights and
-  noise), solved at once by `lightfit.batch.solve_many` (a ``jax.vmap`` of the solve; where it does not
-  exist, ``jax.vmap`` over ``solve_batch``); throughput = B / time, against a Python loop of B single solves.
+  noise), solved at once by `lightfit.engine.solve_many` (a ``jax.vmap`` of the solve); throughput = B / time,
+  against a Python loop of B single solves.
   A vmapped optimistix loop runs until its slowest member converges. (benchmarks/batch.py is the library's
   own, more detailed batch benchmark: padding, device sharding, memory.)
 * ``effects``: per-step and total solve time for diffuse only (ks = 0), + specular, + a point light, + an area
@@ -29,7 +29,6 @@ Outputs in ``--out`` (default benchmarks/results), tagged with the device: ``sca
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
 import traceback
 from pathlib import Path
@@ -43,7 +42,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import lightfit  # noqa: E402
-from lightfit.fit import solve_batch  # noqa: E402
+from lightfit.engine import solve_starts  # noqa: E402
 from lightfit.scene import AmbientLight, LightRig  # noqa: E402
 from lightfit.sensor import srgb_to_linear_np  # noqa: E402
 
@@ -79,11 +78,11 @@ def settings(quick: bool, gpu: bool) -> dict:
 def solve_from_perturbed(capture: C.Capture, problem, free, repeats: int) -> dict:
     rig, material = C.perturbed_start(capture.rig, capture.material, capture.center)
     params = C.anchors([(rig, material)], free, problem.length_scale)
-    timing, out = C.time_call(lambda: solve_batch(problem, params, OPTIONS), repeats)
+    timing, out = C.time_call(lambda: solve_starts(problem, params, OPTIONS), repeats)
     fitted_rig, fitted_material, status, _, steps = C.best_solution(out)
     acc = C.accuracy(fitted_rig, fitted_material, capture.rig, capture.material, capture.center)
     return {
-        "pixels": problem.num_pixels,
+        "pixels": problem.num_used, "bucket": problem.num_pixels,
         "parameters": free.size,
         "steps": steps,
         "status": lightfit.result.status_text(status)[0],
@@ -175,28 +174,19 @@ def batch_problems(capture: C.Capture, count: int, seed: int = 0):
         observed = srgb_to_linear_np(stored).reshape(-1, 3)[index]
         dtype = base.observed.dtype
         weights = 1.0 / np.sqrt(np.asarray(capture.noise.linear_variance(jnp.asarray(observed, dtype))))
+        padding = ((0, base.num_pixels - len(index)), (0, 0))  # the bucket's padding rows: zero weight
+        observed, weights = np.pad(observed, padding), np.pad(weights, padding)
         problems.append(eqx.tree_at(lambda p: (p.observed, p.weights), base,
                                     (jnp.asarray(observed, dtype), jnp.asarray(weights, dtype))))
         rigs.append(rig)
     return problems, rigs
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
-def _vmap_solve_batch(problems, params, options):
-    """``solve_batch`` (one start each) vmapped over a leading axis of independent problems."""
-    def one(problem, param):
-        out = solve_batch(problem, jax.tree_util.tree_map(lambda x: x[None], param), options)
-        return jax.tree_util.tree_map(lambda x: x[0], out)
-    return jax.vmap(one)(problems, params)
-
-
 def batch_solver():
-    """`lightfit.batch.solve_many` (the library's vmapped solve) when it exists, else a vmap of
-    `lightfit.fit.solve_batch`; both take stacked problems and stacked single anchors."""
-    batch = C.optional("lightfit.batch")
-    if batch is not None and hasattr(batch, "solve_many"):
-        return batch.solve_many, "lightfit.batch.solve_many"
-    return _vmap_solve_batch, "vmap(lightfit.fit.solve_batch)"
+    """`lightfit.engine.solve_many` (the engine's vmapped solve of stacked problems from stacked single
+    anchors)."""
+    from lightfit.engine import solve_many
+    return solve_many, "lightfit.engine.solve_many"
 
 
 def part_batch(args, s) -> list[dict]:
@@ -232,14 +222,14 @@ def part_batch(args, s) -> list[dict]:
                 )
             singles = [C.stack([start]) for start in starts[:count]]
             if single_time is None:  # a Python loop of single solves, for comparison
-                single, _ = C.time_call(lambda: solve_batch(problems[0], singles[0], OPTIONS), args.repeats)
+                single, _ = C.time_call(lambda: solve_starts(problems[0], singles[0], OPTIONS), args.repeats)
                 single_time = single.median_s
             loop, _ = C.time_call(
-                lambda: [solve_batch(problems[b], singles[b], OPTIONS) for b in range(count)],
+                lambda: [solve_starts(problems[b], singles[b], OPTIONS) for b in range(count)],
                 max(1, min(args.repeats, 3)),
             )
             return {
-                "pixels": problems[0].num_pixels,
+                "pixels": problems[0].num_used, "bucket": problems[0].num_pixels,
                 "batch": count,
                 "solver": solver_name,
                 "first_s": timing.first_s,
