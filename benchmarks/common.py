@@ -66,7 +66,7 @@ from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
 #: The initial Phong exponent every benchmark fit is given (the truth is 20 or 32): the closed-form starts
-#: cross it with 64 and 512 (see `fit_starts`).
+#: cross it with `lightfit.init.SHININESS_LADDER` (8 is within 25% of 10 and left out; see `fit_starts`).
 INITIAL_SHININESS = 10.0
 
 

@@ -22,7 +22,8 @@ is given the material with n = 10 (shininess free, its closed-form ladder starts
   ``log(n - 1)``, forward-difference Jacobian (``benchmarks/peers.py``'s `NumpyModel`, ``x_scale="jac"``),
   started from the engine's own best closed-form start (`lightfit.engine._starts` with ``n_starts=1``, as
   ``common.fit_starts`` gives it). Both final costs are evaluated by the one NumPy cost; ``ratio_whole`` =
-  scipy time / lightfit's whole fit (rasterize included), ``ratio_engine`` = scipy time / the engine alone.
+  scipy time / lightfit's whole fit of that same draw (rasterize included), ``ratio_engine`` = scipy time /
+  its engine alone.
 * ``fresh``: a fresh process's first fit (``python -c "import lightfit ...; fit_observations(...)"``, 64²
   by default), wall time of the subprocess (interpreter start and import included), with
   ``LIGHTFIT_CACHE_DIR`` set to an empty temporary folder and `lightfit.cache.enable_compilation_cache`
@@ -188,6 +189,8 @@ def part_whole(args, rows: list, log) -> dict:
             "status": result.status,
             "steps": result.steps,
             "starts": result.starts,
+            "steps_all": "/".join(str(run["result"].steps) for run in runs),
+            "starts_all": "/".join(str(run["result"].starts) for run in runs),
             "dir_err_deg": statistics.median(errors),
             "dir_err_max_deg": max(errors),
             "reduced_chi2": float(result.reduced_chi2),
@@ -200,9 +203,48 @@ def part_whole(args, rows: list, log) -> dict:
             f"{med['engine_s'] * 1e3:.1f} + words {med['words_s'] * 1e3:.1f} ms; {result.status}, "
             f"{result.steps} steps, dir err {row['dir_err_deg']:.4f} deg"
         )
+        if "breakdown" in args.only:
+            row.update(breakdown(args, scene, last, log))
         if "scipy" in args.only and last["problem"].num_used <= args.scipy_max_pixels:
             row.update(scipy_peer(args, scene, last, log))
         rows.append(row)
+
+
+def _median_call(fn, repeats: int):
+    """First call apart, then the median of ``repeats`` calls (each blocked until ready)."""
+    started = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - started
+    times = []
+    for _ in range(max(repeats, 1)):
+        started = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - started)
+    return first, statistics.median(times), out
+
+
+def breakdown(args, scene: Scene, run: dict, log) -> dict:
+    """Where the engine's time goes, on the last draw's problem: the engine's start construction alone
+    (`lightfit.engine._starts`, jitted by itself: candidates x shininess ladder scored in closed form) and one
+    `lightfit.engine.solve_starts` solve from its best start (default options)."""
+    from benchmarks import common as C
+    from lightfit.engine import solve_starts
+
+    problem, options = run["problem"], lf.FitOptions()
+    _, starts_s, starts = _median_call(lambda: C.fit_starts(problem, scene.free, options, noise=NOISE), 3)
+    anchors = C.anchors(starts[:1], scene.free, problem.length_scale)
+    _, solve_s, out = _median_call(lambda: solve_starts(problem, anchors, options), 3)
+    steps = int(np.asarray(out[4])[0])
+    log(
+        f"  breakdown: engine starts alone {starts_s * 1e3:.1f} ms; one solve from the best start "
+        f"{solve_s * 1e3:.1f} ms ({steps} steps, {solve_s / max(steps, 1) * 1e3:.2f} ms/step)"
+    )
+    return {
+        "starts_s": starts_s,
+        "solve1_s": solve_s,
+        "solve1_steps": steps,
+        "ms_per_step": 1e3 * solve_s / max(steps, 1),
+    }
 
 
 def scipy_peer(args, scene: Scene, run: dict, log) -> dict:
@@ -409,8 +451,9 @@ def part_suite(args, rows: list, log) -> None:
                 command, env=_child_env(), capture_output=True, text=True, timeout=args.child_timeout
             )
             wall = time.perf_counter() - started
-            if done.returncode != 0:
-                log(f"[suite {phase}] rc {done.returncode}: {done.stderr.strip().splitlines()[-3:]}")
+            problems = [line for line in done.stderr.splitlines() if "error" in line.lower()]
+            if done.returncode != 0:  # lightfit fit exits 1 when a capture did not converge: say which
+                log(f"[suite {phase}] rc {done.returncode}: " + " | ".join(problems[-14:]))
             rows.append(
                 {
                     "part": "suite",
@@ -419,6 +462,7 @@ def part_suite(args, rows: list, log) -> None:
                     "wall_s": wall,
                     "per_capture_s": wall / max(len(captures), 1),
                     "rc": done.returncode,
+                    "errors": " | ".join(problems[-14:])[:500],
                     "cache_files": sum(1 for _ in cache.rglob("*") if _.is_file()),
                 }
             )
@@ -459,8 +503,11 @@ WHOLE_COLUMNS = [
     ("build_s", "raster+build s"),
     ("engine_s", "engine s"),
     ("words_s", "words s"),
-    ("steps", "steps"),
+    ("steps_all", "steps (each repeat)"),
     ("starts", "starts"),
+    ("starts_s", "engine starts alone s"),
+    ("solve1_s", "1 solve s"),
+    ("ms_per_step", "ms/step"),
     ("dir_err_deg", "dir err °"),
     ("scipy_s", "scipy lm s"),
     ("scipy_nfev", "scipy nfev"),
@@ -568,8 +615,14 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-repeats", type=int, default=3)
     parser.add_argument(
         "--only",
-        default="whole,scipy,fresh,batch",
-        help="comma list of parts: whole,scipy,fresh,batch,suite (scipy runs inside whole)",
+        default="whole,breakdown,scipy,fresh,batch",
+        help="comma list of parts: whole,breakdown,scipy,fresh,batch,suite (breakdown and scipy run inside "
+        "whole)",
+    )
+    parser.add_argument(
+        "--append",
+        action="store_true",
+        help="keep the rows of parts not run now from an existing CSV of the same label",
     )
     parser.add_argument(
         "--suite", action="store_true", help="also run the data_synth suite part (minutes on a CPU)"
@@ -616,9 +669,20 @@ def main(argv=None) -> int:
     )
     info = machine(load)
     rows: list[dict] = []
+    if args.append and (args.out / f"engine_{args.label}.csv").exists():
+        from benchmarks import common as C
+
+        old = C.read_csv(args.out / f"engine_{args.label}.csv")
+        rows = [row for row in old if row.get("part") not in args.only]
+        earlier = C.read_machine(args.out / f"engine_{args.label}.csv")
+        info["appended"] = (
+            f"rows of parts {sorted({r['part'] for r in rows})} kept from an earlier run "
+            f"({earlier.get('date', '?')}, commit {earlier.get('lightfit_commit', '?')}, "
+            f"load {earlier.get('load_avg_1_5_15', '?').split(' at')[0]} at its start)"
+        )
     steps = [("whole", part_whole), ("fresh", part_fresh), ("batch", part_batch), ("suite", part_suite)]
     for name, fn in steps:
-        if name in args.only or (name == "whole" and "scipy" in args.only):
+        if name in args.only or (name == "whole" and args.only & {"scipy", "breakdown"}):
             started = time.perf_counter()
             try:
                 fn(args, rows, log)
