@@ -32,8 +32,10 @@ timed). Timings:
 * ``full_first_s``: the first full fit (trace + compile + run) -- ``compile_s = full_first_s - full_s``;
 * ``full_s``: median of ``--repeats`` full fits after it: rasterize + compact + closed-form init + multi-start
   solve + re-weighted solve + covariance (`lightfit.fit_observations`);
-* ``build_s`` (rasterize + compact), ``init_s`` (closed-form candidates scored), ``solve_s``
-  (`lightfit.engine.solve_starts` alone, from the same starts, already compiled): medians, each ended with
+* ``build_s`` (rasterize + compact), ``init_s`` (the engine's start construction alone,
+  `lightfit.engine._starts`: closed-form candidates scored), ``solve_s`` (`lightfit.engine.solve_starts`
+  alone, vmapped over as many of those starts as the full fit solved, ``result.starts``: the engine solves
+  further starts only while the best is not adequate; already compiled): medians, each ended with
   ``jax.block_until_ready``; ``rest_s = full_s - build_s - init_s - solve_s`` is the re-weighted solve, the
   covariance and host work.
 
@@ -178,7 +180,7 @@ class Runner:
                                      self.repeats)
         init, starts = C.time_call(lambda: C.fit_starts(problem, free, options, capture.guess,
                                                         templates=capture.rig.lights), self.repeats)
-        params = C.anchors(starts, free, problem.length_scale)
+        params = C.anchors(starts[:max(int(result.starts), 1)], free, problem.length_scale)
         solve, out = C.time_call(lambda: solve_starts(problem, params, options), self.repeats)
         _, _, solve_status, _, solve_steps = C.best_solution(out)
         rtol, atol = options.tolerances(problem.observed.dtype)
@@ -443,13 +445,14 @@ def write_report(rows, path: Path, machine: dict, png_path) -> Path:
                 "init + multi-start solve + re-weighted solve + covariance); `compile s`: first call minus "
                 "that; `raster s`, `init s`, `solve s`: the steps alone (solve = "
                 "`lightfit.engine.solve_starts` "
-                "from the same starts); `dir err deg`: largest angle between fitted and true light "
+                "from as many of the engine's starts as the full fit solved); "
+                "`dir err deg`: largest angle between fitted and true light "
                 "directions (from the object center for point/area lights); `err/CRB`: RMS over all fitted "
                 "entries of error / Cramér–Rao bound at the truth (≈ 1 for an efficient fit; all pixels, "
                 "per-pixel shading); `I rel err`, `n rel err`, `pos rel err`: largest relative errors of "
                 "intensities, shininess and point/area positions. Errors are RMS over the noise draws "
                 "(`--trials`; the first is the timed fit); with few draws they scatter by about the CRB. "
-                "`steps` counts the first solve and the re-weighted solve of the full fit; `solve steps` "
+                "`steps` counts every solve of the full fit (starts and re-weighting); `solve steps` "
                 "the solve alone (so a `max_steps` cap shows there)."
             ),
         )

@@ -57,6 +57,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+# On a GPU JAX preallocates 75% of the device's memory per process: off, so that the fresh-process and suite
+# children (subprocesses started while this one holds the GPU) can allocate too. Inherited by the children.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
