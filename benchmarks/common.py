@@ -12,7 +12,7 @@
   lightfit's own forward model, the same noise model). The ``source`` column of every result says which.
 * **fitting pieces**: the effects and free parameters a fit derives (`effects_for`, `free_for`), the same
   multi-start anchors `lightfit.fit_problem` solves from (`fit_starts`: the engine's own start construction,
-  `lightfit.engine._starts`, on `lightfit.fitting.engine_input`), a fixed perturbation of the truth
+  `lightfit.engine.select_starts`, on `lightfit.fitting.engine_input`), a fixed perturbation of the truth
   (`perturbed_start`), the best solution of a `lightfit.engine.solve_starts` (`best_solution`).
 * **accuracy** (`accuracy`): direction error (degrees), intensity / shininess / position relative errors, and
   the error in units of the Cramér–Rao bound.
@@ -727,8 +727,9 @@ def full_fit(capture: Capture, options, *, shading: str | None = None):
 def fit_starts(problem, free, options, material: Material | None = None, templates=None,
                noise: NoiseModel | None = None) -> list[tuple[LightRig, Material]]:
     """The anchors `lightfit.fit_problem` solves from without a user guess, from the engine's own start
-    construction (`lightfit.engine._starts`: closed-form candidates crossed with the shininess ladder, scored
-    with closed-form intensities, the ``options.n_starts`` best), on the same `lightfit.fitting.engine_input`
+    construction (`lightfit.engine.select_starts`: closed-form candidates crossed with the shininess ladder,
+    scored with closed-form intensities, the ``options.n_starts`` best), on the same
+    `lightfit.fitting.engine_input`
     (`template_rig`-based template) a fit builds. ``material`` is ignored: the engine starts from the
     problem's material (`build` gives it `Capture.guess`). Compiled once per structure and options."""
     del material
@@ -740,7 +741,7 @@ def fit_starts(problem, free, options, material: Material | None = None, templat
 
 @functools.partial(jax.jit, static_argnames=("free", "options"))
 def _engine_starts(member, free, options):
-    return _engine._starts(member, free, options)
+    return _engine.select_starts(member, free, options)
 
 
 def stack(trees):

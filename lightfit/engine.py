@@ -393,13 +393,13 @@ def scoring_subset(problem: Problem, pixels: int = SCORING_PIXELS) -> Problem:
     per_pixel = (gbuffer.mask, gbuffer.depth, gbuffer.triangle_id, gbuffer.barycentrics, gbuffer.vertex_ids,
                  gbuffer.front_facing, gbuffer.surface, problem.observed, problem.weights, problem.valid,
                  problem.view_index)
-    return eqx.tree_at(lambda p: (p.gbuffer.mask, p.gbuffer.depth, p.gbuffer.triangle_id, p.gbuffer.barycentrics,
-                                  p.gbuffer.vertex_ids, p.gbuffer.front_facing, p.gbuffer.surface, p.observed,
-                                  p.weights, p.valid, p.view_index),
+    return eqx.tree_at(lambda p: (p.gbuffer.mask, p.gbuffer.depth, p.gbuffer.triangle_id,
+                                  p.gbuffer.barycentrics, p.gbuffer.vertex_ids, p.gbuffer.front_facing,
+                                  p.gbuffer.surface, p.observed, p.weights, p.valid, p.view_index),
                        problem, jax.tree_util.tree_map(every, per_pixel))
 
 
-def _starts(member: EngineInput, free: FreeParameters, options: FitOptions):
+def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions):
     """The ``n_starts`` best (rig, material) starts, stacked, and their closed-form costs on the scoring
     subset of pixels (module docstring, step 1)."""
     problem, template = scoring_subset(member.problem), member.template
@@ -430,7 +430,7 @@ def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions) -
 def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) -> tuple[EngineOutput, Array]:
     """`fit_member` and the weights its final solve used."""
     problem = member.problem
-    rigs, materials, start_costs = _starts(member, free, options)
+    rigs, materials, start_costs = select_starts(member, free, options)
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
 
