@@ -9,7 +9,9 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    are kept.
 2. **Search.** The best start is solved (optimistix least squares, Jacobi-scaled, structured Jacobian:
    `lightfit.problem.residuals_and_jacobian`). Further starts are solved, one at a time, only while the best
-   solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit``. With a noise
+   solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit`` (by default
+   three standard deviations of a reduced chi-square above 1); with several lights every start is solved (an
+   adequate fit can be one of several equally good splits of the light between them). With a noise
    model the misfit ratio is the reduced chi-square; without one it is the residual variance over a noise
    variance estimated from differences of neighbouring pixels (raster-order neighbours of the same view),
    which is ~1 for a model that explains the photo up to noise and grows with any smooth misfit such as a
@@ -444,6 +446,15 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
     carry = (jnp.array(0), jnp.array(0), problem.weights, first_param, first_param.zeros(),
              jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0))
 
+    nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
+    threshold = (1.0 + 3.0 * jnp.sqrt(2.0 / nfree) if options.search_misfit is None
+                 else jnp.asarray(options.search_misfit, dtype))
+
+    # With several lights an adequate fit can still be one of several equally good splits of the light
+    # between them (two lights 1 deg apart: one bright, one parked dim 30 deg away, at the same chi-square
+    # as a close pair): every start is solved and the best kept, and the flags judge the split.
+    several_lights = len(free.kinds) > 1
+
     def cond(carry):
         return carry[1] < 2
 
@@ -463,7 +474,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
                                                ((cost, best_cost), (misfit, best_misfit),
                                                 (status, best_status)))
         next_start = next_start + searching
-        more = searching & (best_misfit > options.search_misfit) & (next_start < count) \
+        more = searching & ((best_misfit > threshold) | several_lights) & (next_start < count) \
             & jnp.isfinite(start_costs[jnp.minimum(next_start, count - 1)])
         go_reweight = searching & ~more & reweight
         phase = jnp.where(more, 0, jnp.where(go_reweight, 1, 2))

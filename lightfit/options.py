@@ -47,7 +47,9 @@ class FitOptions:
         n_candidates: closed-form candidate geometries scored (each crossed with a few shininess values).
         search_misfit: the misfit ratio (reduced chi-square with a noise model; without one, the residual
             variance over the noise variance estimated from neighbouring pixels) above which further starts
-            are solved.
+            are solved; ``None`` (default) is three standard deviations of a reduced chi-square above 1,
+            ``1 + 3 sqrt(2 / nfree)``: an answer the data contradict is never accepted as the only start
+            (a real photo that no start fits to its noise level is searched with every start).
         robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on whitened residuals, for outliers such as
             unmodelled shadows; ``robust_scale`` is its transition in units of the noise standard deviation.
         reweight: with a known shot-noise term, recompute the weights at the fitted model and solve again
@@ -64,7 +66,7 @@ class FitOptions:
     max_steps: int = 100
     n_starts: int = 4
     n_candidates: int = 48
-    search_misfit: float = 1.5
+    search_misfit: float | None = None
     robust: str | None = None
     robust_scale: float = 3.0
     reweight: bool = True
@@ -83,8 +85,8 @@ class FitOptions:
                                     f"got {self.robust!r}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
-        if not self.search_misfit > 0:
-            raise InvalidSceneError(f"fit: search_misfit must be > 0, got {self.search_misfit}")
+        if self.search_misfit is not None and not self.search_misfit > 0:
+            raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

@@ -37,6 +37,7 @@ settings.load_profile("lightfit")
 # stay hermetic (no files under ~/.cache, no global JAX setting left behind). tests/test_engine.py checks
 # the cache in subprocesses of its own.
 os.environ["LIGHTFIT_CACHE_DIR"] = "off"
+jax.config.update("jax_enable_compilation_cache", False)
 
 
 # ------------------------------------------------------------------------------------------- precision
