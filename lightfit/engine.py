@@ -386,19 +386,13 @@ def scoring_subset(problem: Problem, pixels: int = SCORING_PIXELS) -> Problem:
     stride = max(1, -(-problem.num_pixels // pixels))
     if stride == 1:
         return problem
-    rows = problem.num_pixels
 
     def every(x):
-        return x[::stride] if getattr(x, "ndim", 0) and x.shape[0] == rows else x
+        return x[::stride]
 
-    gbuffer = problem.gbuffer
-    per_pixel = (gbuffer.mask, gbuffer.depth, gbuffer.triangle_id, gbuffer.barycentrics, gbuffer.vertex_ids,
-                 gbuffer.front_facing, gbuffer.surface, problem.observed, problem.weights, problem.valid,
-                 problem.view_index)
-    return eqx.tree_at(lambda p: (p.gbuffer.mask, p.gbuffer.depth, p.gbuffer.triangle_id,
-                                  p.gbuffer.barycentrics, p.gbuffer.vertex_ids, p.gbuffer.front_facing,
-                                  p.gbuffer.surface, p.observed, p.weights, p.valid, p.view_index),
-                       problem, jax.tree_util.tree_map(every, per_pixel))
+    return eqx.tree_at(lambda p: (p.gbuffer, p.observed, p.weights, p.valid, p.view_index), problem,
+                       (problem.gbuffer.map_pixels(every), every(problem.observed), every(problem.weights),
+                        every(problem.valid), every(problem.view_index)))
 
 
 def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions):

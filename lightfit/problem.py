@@ -172,9 +172,8 @@ def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, ke
     per_pixel = []
     for gbuffer, offset in zip(gbuffers, offsets, strict=True):
         shifted = eqx.tree_at(lambda g: g.vertex_ids, gbuffer, gbuffer.vertex_ids + int(offset))
-        fields = (shifted.mask, shifted.depth, shifted.triangle_id, shifted.barycentrics, shifted.vertex_ids,
-                  shifted.front_facing, shifted.surface)
-        per_pixel.append(jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), fields))
+        per_pixel.append(jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]),
+                                                shifted.per_pixel()))
     flat = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0)[index], *per_pixel)
     mask, depth, triangle_id, barycentrics, vertex_ids, front_facing, surface = flat
     if keep_vertices:

@@ -104,10 +104,16 @@ class GBuffer(eqx.Module):
         def pick(x):
             return x.reshape((-1,) + x.shape[len(self.shape):])[take]
 
-        per_pixel = (self.mask, self.depth, self.triangle_id, self.barycentrics, self.vertex_ids,
-                     self.front_facing, self.surface)
-        picked = jax.tree_util.tree_map(pick, per_pixel)
-        return GBuffer(*picked, vertex_surface=self.vertex_surface), pixel_index
+        return self.map_pixels(pick), pixel_index
+
+    def per_pixel(self) -> tuple:
+        """The per-pixel fields, in constructor order (all but ``vertex_surface``): the one list of them."""
+        return (self.mask, self.depth, self.triangle_id, self.barycentrics, self.vertex_ids,
+                self.front_facing, self.surface)
+
+    def map_pixels(self, fn) -> GBuffer:
+        """A G-buffer whose per-pixel arrays are ``fn`` of these (``vertex_surface`` kept)."""
+        return GBuffer(*jax.tree_util.tree_map(fn, self.per_pixel()), vertex_surface=self.vertex_surface)
 
 
 def concatenate_gbuffers(gbuffers: list[GBuffer]) -> GBuffer:
