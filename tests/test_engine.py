@@ -287,6 +287,6 @@ def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
     def compiled_the_fit(run):
         return any("fit_program" in name for name in run["compiled"])
 
-    assert compiled_the_fit(runs[0]) and runs[0]["hits"] == 0
-    assert not compiled_the_fit(runs[1]) and runs[1]["hits"] >= 1, runs[1]
+    assert compiled_the_fit(runs[0])  # (a program met twice in one process already hits the cache)
+    assert not compiled_the_fit(runs[1]) and runs[1]["hits"] > runs[0]["hits"], runs
     assert any((tmp_path / "cache").iterdir())
