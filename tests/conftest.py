@@ -40,6 +40,16 @@ os.environ["LIGHTFIT_CACHE_DIR"] = "off"
 jax.config.update("jax_enable_compilation_cache", False)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop every compiled program after each test module. Each module compiles its own fit structures; kept
+    for the whole session, the suite's few hundred XLA CPU executables ended in a segmentation fault inside
+    XLA's compiler near the end of the run (twice, in test_shading), with the process close to the kernel's
+    memory-map limit (vm.max_map_count 65530)."""
+    yield
+    jax.clear_caches()
+
+
 # ------------------------------------------------------------------------------------------- precision
 
 
