@@ -264,8 +264,8 @@ json.dump(dict(events, status=status), sys.stdout)
 
 
 def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
-    """``lightfit fit`` keeps compiled programs in ``--cache-dir``: a second, fresh process loads the fit
-    program from it instead of compiling it (the bundled example)."""
+    """``lightfit fit`` keeps compiled programs in ``--cache-dir``: a second, fresh process loads every
+    program it needs, the fit program included, from it instead of compiling (the bundled example)."""
     import json
     import os
     import subprocess
@@ -287,6 +287,7 @@ def test_command_persistent_cache_serves_a_fresh_process(tmp_path):
     def compiled_the_fit(run):
         return any("fit_program" in name for name in run["compiled"])
 
-    assert compiled_the_fit(runs[0])  # (a program met twice in one process already hits the cache)
-    assert not compiled_the_fit(runs[1]) and runs[1]["hits"] > runs[0]["hits"], runs
+    # XLA's compile event fires for every program a process needs, cache hit or not.
+    assert compiled_the_fit(runs[0]) and runs[0]["hits"] < len(runs[0]["compiled"])
+    assert compiled_the_fit(runs[1]) and runs[1]["hits"] >= len(runs[1]["compiled"]), runs[1]  # all from disk
     assert any((tmp_path / "cache").iterdir())
