@@ -92,6 +92,10 @@ class NoiseParameters(eqx.Module):
                                           self.srgb)
         return safe_divide(1.0, jnp.sqrt(variance))
 
+    def weights_at(self, problem: Problem, rig: LightRig, material: Material) -> jnp.ndarray:
+        """``(P, 3)`` weights at the model of ``rig``/``material`` (re-weighting), zero on padding rows."""
+        return self.weights(model_values(problem, rig, material)) * problem.valid[:, None]
+
 
 class EngineInput(eqx.Module):
     """One member of a batch.
@@ -474,7 +478,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
         phase = jnp.where(more, 0, jnp.where(go_reweight, 1, 2))
         if options.reweight:
             rig, material = best_param.unpack(best_theta)
-            reweighted = member.noise.weights(model_values(problem, rig, material)) * problem.valid[:, None]
+            reweighted = member.noise.weights_at(problem, rig, material)
             weights = jnp.where(go_reweight, reweighted, weights)
         return (next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status,
                 steps + taken, solved + searching)

@@ -34,6 +34,7 @@ from lightfit.params import FreeParameters
 from lightfit.problem import Observation, Problem, build_problem
 from lightfit.result import FitResult
 from lightfit.scene import (
+    DEFAULT_AREA_SAMPLES,
     LIGHT_KINDS,
     AmbientLight,
     AreaLight,
@@ -46,9 +47,6 @@ from lightfit.scene import (
 )
 from lightfit.sensor import NoiseModel, Sensor
 from lightfit.uncertainty import result_from_output
-
-_DEFAULT_AREA_SAMPLES = 4
-
 
 # ------------------------------------------------------------------------------------------ set-up
 
@@ -99,7 +97,7 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
     return effects, free, held
 
 
-def default_light(kind: str, samples_per_side: int = _DEFAULT_AREA_SAMPLES):
+def default_light(kind: str, samples_per_side: int = DEFAULT_AREA_SAMPLES):
     """A template light of ``kind`` with the defaults a fit holds when nothing else is known: inverse-square
     fall-off for point lights; a 1 x 1 area light facing the object (zero normal) with
     ``samples_per_side``."""

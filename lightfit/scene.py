@@ -353,6 +353,10 @@ class PointLight(eqx.Module):
     kind = "point"
 
 
+# Area lights' integration grid per side when nothing else says (the model, the capture format and the fit).
+DEFAULT_AREA_SAMPLES = 4
+
+
 class AreaLight(eqx.Module):
     """A one-sided emitting rectangle, integrated on a fixed stratified grid of sample points.
 
@@ -373,7 +377,7 @@ class AreaLight(eqx.Module):
     normal: Float[Array, "3"] = eqx.field(converter=_vec3)
     size: Float[Array, "2"] = eqx.field(converter=_float_array, default=(1.0, 1.0))
     intensity: Float[Array, "3"] = eqx.field(converter=_rgb, default=1.0)
-    samples_per_side: int = eqx.field(static=True, default=4)
+    samples_per_side: int = eqx.field(static=True, default=DEFAULT_AREA_SAMPLES)
 
     kind = "area"
 

@@ -24,7 +24,7 @@ import numpy as np
 from lightfit.engine import NoiseParameters, assess_solution, covariance_from_jacobian
 from lightfit.geometry import angle_between_deg
 from lightfit.params import FreeParameters, Parameterization, natural_units
-from lightfit.problem import Problem, model_values, residuals_and_jacobian
+from lightfit.problem import Problem, residuals_and_jacobian
 from lightfit.result import FitResult, status_text
 from lightfit.scene import DirectionalLight, LightRig, Material, PointLight
 from lightfit.sensor import NoiseModel
@@ -267,8 +267,7 @@ def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     rig, material = param.unpack(param.zeros())
     if noise_values is not None:
         noise = NoiseParameters(*noise_values, srgb=srgb)
-        problem = problem.with_weights(noise.weights(model_values(problem, rig, material))
-                                       * problem.valid[:, None])
+        problem = problem.with_weights(noise.weights_at(problem, rig, material))
     _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
     covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
     _, factor = natural_units(rig, material, free, problem.length_scale)

@@ -9,7 +9,17 @@ from pathlib import Path
 import numpy as np
 
 from lightfit.effects import Effects
-from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera, Light, LightRig, Material, Mesh, Scene
+from lightfit.scene import (
+    DEFAULT_AREA_SAMPLES,
+    LIGHT_KINDS,
+    AmbientLight,
+    Camera,
+    Light,
+    LightRig,
+    Material,
+    Mesh,
+    Scene,
+)
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 
 FORMAT_VERSION = 1
@@ -19,7 +29,6 @@ SHADING_MODES = ("pixel", "vertex")
 SPECULAR_MODELS = ("phong", "blinn")
 COLOR_SPACES = ("srgb", "linear")
 BIT_DEPTHS = (8, 16, 32)
-DEFAULT_AREA_SAMPLES = 4
 
 
 class CaptureError(ValueError):
