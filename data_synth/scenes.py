@@ -65,6 +65,15 @@ def torus() -> SceneGeometry:
     return _single("torus", mesh)
 
 
+def ellipsoid(subdivisions: int = 4) -> SceneGeometry:
+    """A convex ellipsoid with semi-axes 1.0 x 0.75 x 0.55, turned 30 degrees about y and 20 about x (normals
+    not the sphere's: every normal direction is seen once, but unevenly)."""
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions)
+    mesh.apply_transform(np.diag([1.0, 0.75, 0.55, 1.0]))
+    mesh.apply_transform(_rotation("x", 20.0) @ _rotation("y", 30.0))
+    return _single("ellipsoid", trimesh.Trimesh(mesh.vertices, mesh.faces))
+
+
 def box() -> SceneGeometry:
     """A 1.2 x 0.9 x 0.7 box with split vertices, so that each face has its own flat normal."""
     mesh = trimesh.creation.box(extents=(1.2, 0.9, 0.7))
@@ -153,7 +162,7 @@ def two_objects() -> SceneGeometry:
 
 
 SCENES: dict[str, Callable[[], SceneGeometry]] = {
-    "sphere": sphere, "torus": torus, "box": box, "capsule": capsule, "blob": blob,
+    "sphere": sphere, "ellipsoid": ellipsoid, "torus": torus, "box": box, "capsule": capsule, "blob": blob,
     "textured_sphere": textured_sphere, "two_objects": two_objects,
 }
 

@@ -131,6 +131,10 @@ class EngineOutput(eqx.Module):
         lit_fraction: ``(K,)`` per light, the fraction of pixels that face it; chi2_off: ``(K,)`` chi-square
             (no robust loss) with that light switched off.
         finite: residuals and Jacobian finite at the solution.
+        adequate: the solution is acceptable apart from the solver's stop (`verdict`): with a noise model its
+            reduced chi-square (``reduced_chi2_plain``) is at most ``FitOptions.accept_chi2``, and no start
+            of the search scored better (``best_start_cost`` against ``solution_start_cost``, closed-form
+            costs on the scoring subset).
         start_costs: ``(n_starts,)`` closed-form costs of the starts (``inf`` for starts not available).
         history: ``(max_steps + 1,)`` cost after each step of the final solve (NaN past ``history_length``;
             all NaN unless recorded).
@@ -154,6 +158,10 @@ class EngineOutput(eqx.Module):
     lit_fraction: Float[Array, " K"]
     chi2_off: Float[Array, " K"]
     finite: Bool[Array, ""]
+    adequate: Bool[Array, ""]
+    reduced_chi2_plain: Float[Array, ""]
+    best_start_cost: Float[Array, ""]
+    solution_start_cost: Float[Array, ""]
     start_costs: Float[Array, " S"]
     history: Float[Array, " H"]
     history_length: Int[Array, ""]
@@ -354,6 +362,28 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
                 lit_fraction=lit, chi2_off=chi2_off, finite=finite)
 
 
+def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: Material, numbers: dict,
+            start_costs: jnp.ndarray, options: FitOptions) -> dict:
+    """Whether the solution is *adequate*, apart from whether the solver stopped cleanly.
+
+    Not adequate when (a) with a noise model, the reduced chi-square (without the robust loss) is above
+    ``options.accept_chi2``: the data contradict the model at the solution; or (b) a start of the search
+    scored a closed-form cost more than 2% below the solution's own closed-form cost on the same pixels
+    and weights: a better basin exists that the solves did not reach.
+
+    Returns ``adequate``, ``reduced_chi2_plain``, ``best_start_cost`` and ``solution_start_cost``.
+    """
+    problem = scoring_subset(member.problem)
+    nfree = jnp.maximum(numbers["ndata"] - free.size, 1)
+    reduced = numbers["chi2_plain"] / nfree
+    _, own = initial.solve_intensities(problem, rig, material, free.ambient)
+    best_start = jnp.min(jnp.where(jnp.isfinite(start_costs), start_costs, jnp.inf))
+    better_basin = best_start < 0.98 * own
+    fits_noise = (reduced <= options.accept_chi2) if member.problem.noise_known else jnp.array(True)
+    return dict(adequate=fits_noise & ~better_basin, reduced_chi2_plain=reduced, best_start_cost=best_start,
+                solution_start_cost=own)
+
+
 # ---------------------------------------------------------------------------------------------- program
 
 
@@ -399,27 +429,28 @@ def scoring_subset(problem: Problem, pixels: int = SCORING_PIXELS) -> Problem:
                         every(problem.valid), every(problem.view_index)))
 
 
+def search_width(options: FitOptions, materials: int) -> int:
+    """How many starts the search keeps: ``n_starts`` to solve and as many in reserve (solved only while
+    the fit is not adequate), and at least one per shininess rung."""
+    return max(2 * options.n_starts, materials)
+
+
 def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions):
-    """The ``n_starts`` best (rig, material) starts, stacked, and their closed-form costs on the scoring
-    subset of pixels (module docstring, step 1)."""
+    """The starts, stacked, best first: the user's rig when given, then the search's distinct rigs
+    (`lightfit.init.search_starts` on the scoring subset of pixels), their materials, and their closed-form
+    costs on that subset (``nan`` for the user's rig, ``inf`` for a start not available)."""
     problem, template = scoring_subset(member.problem), member.template
-    materials, distinct = _shininess_materials(problem, free)
-    candidates = initial.candidate_rigs(problem, template, options.n_candidates, options.seed)
-    rigs = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template,
-                                  candidates)
-    solved, costs = initial.score_candidates(problem, rigs, materials, free.ambient)  # (C + 1, M)
-    costs = jnp.where(distinct[None, :], costs, jnp.inf)
-    # Slot 0 is the user's guess: always solved first when given (with its own material), never otherwise.
-    first = jnp.where(member.use_start, -jnp.inf, jnp.inf)
-    costs = costs.at[0].set(jnp.where(jnp.arange(costs.shape[1]) == 0, first,
-                                      jnp.where(member.use_start, costs[0], jnp.inf)))
-    count = min(options.n_starts, costs.size)
-    order = jax.lax.top_k(-costs.reshape(-1), count)[1]
-    which, rung = order // costs.shape[1], order % costs.shape[1]
-    rigs = jax.tree_util.tree_map(lambda x: x[which, rung], solved)
-    starts_material = _take(materials, rung)
-    start_costs = jnp.where(member.use_start & (jnp.arange(count) == 0), jnp.nan, costs.reshape(-1)[order])
-    return rigs, starts_material, start_costs
+    materials, usable = _shininess_materials(problem, free)
+    beam = search_width(options, usable.shape[0])
+    rigs, which, costs = initial.search_starts(problem, template, materials, usable, free.ambient, beam,
+                                               options.n_candidates, options.seed)
+    stacked = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template, rigs)
+    starts_material = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]),
+                                             problem.material, _take(materials, which))
+    ranked = jnp.concatenate([jnp.where(member.use_start, -jnp.inf, jnp.inf)[None], costs])
+    order = jnp.argsort(ranked)  # the user's rig first when given, unavailable starts last
+    start_costs = jnp.where(jnp.isneginf(ranked[order]), jnp.nan, ranked[order])
+    return _take(stacked, order), _take(starts_material, order), start_costs
 
 
 def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
@@ -447,11 +478,11 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
     threshold = (1.0 + 3.0 * jnp.sqrt(2.0 / nfree) if options.search_misfit is None
                  else jnp.asarray(options.search_misfit, dtype))
-
     # With several lights an adequate fit can still be one of several equally good splits of the light
     # between them (two lights 1 deg apart: one bright, one parked dim 30 deg away, at the same chi-square
-    # as a close pair): every start is solved and the best kept, and the flags judge the split.
-    several_lights = len(free.kinds) > 1
+    # as a close pair): the first n_starts starts are all solved and the best kept, and the flags judge the
+    # split. The reserve (the search's further distinct rigs) is solved only while the fit is not adequate.
+    always = options.n_starts if len(free.kinds) > 1 else 1
 
     def cond(carry):
         return carry[1] < 2
@@ -472,8 +503,8 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
                                                ((cost, best_cost), (misfit, best_misfit),
                                                 (status, best_status)))
         next_start = next_start + searching
-        more = searching & ((best_misfit > threshold) | several_lights) & (next_start < count) \
-            & jnp.isfinite(start_costs[jnp.minimum(next_start, count - 1)])
+        more = searching & ((best_misfit > threshold) | (next_start < always)) & (next_start < count) \
+            & ~jnp.isposinf(start_costs[jnp.minimum(next_start, count - 1)])
         go_reweight = searching & ~more & reweight
         phase = jnp.where(more, 0, jnp.where(go_reweight, 1, 2))
         if options.reweight:
@@ -487,6 +518,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
     final = problem.with_weights(weights)
     rig, material = param.unpack(theta)
     numbers = assess_solution(final, free, rig, material, options)
+    numbers.update(verdict(member, free, rig, material, numbers, start_costs, options))
     if options.record_history:
         history, length = _stepped_history(final, param, options)
     else:

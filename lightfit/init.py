@@ -6,22 +6,19 @@
    and trimmed of the brightest residuals (highlights), give the dominant light's direction.
 2. **Highlight peak.** The pixel the Lambertian model under-predicts most is taken as a specular peak; for
    Phong the light is then the mirror of the view direction, ``L = 2 (N . V) N - V``.
-3. **Candidate geometries.** Those directions plus a Fibonacci set over the camera side of the sphere (point
-   and area lights placed along them at distances from just above the surface to 100 radii; the first light
-   tries every distance along both closed-form directions), combined over lights by a seeded plan
-   (`candidate_plan`, host data), and crossed with a few shininess values.
-4. **Closed-form intensities.** For fixed geometry and shininess the image is linear in every intensity and
-   the ambient term, per channel, so each candidate gets its best intensities from a small weighted
-   least-squares solve; all candidates are scored inside the compiled fit (`score_candidates`), and the best
-   few start the nonlinear solver.
+3. **Search.** Candidate lights on a grid: the two closed-form directions and a Fibonacci set over the
+   camera side of the sphere (point and area lights at every rung of a distance ladder, from just above the
+   surface to 100 radii), crossed with a few shininess values. For fixed geometry and shininess the image
+   is linear in every intensity and the ambient term, per channel, so each candidate rig is scored exactly
+   by a small non-negative least-squares solve (`nonnegative_solve`). Rigs are built light by light
+   (`search_starts`: matching pursuit with a beam of distinct basins); the best few start the nonlinear
+   solver.
 
 Everything here is jit- and vmap-able over a batch of problems; padding rows (``problem.valid`` False) carry
 no weight and are left out of every quantile.
 """
 
 from __future__ import annotations
-
-import functools
 
 import equinox as eqx
 import jax
@@ -39,10 +36,13 @@ _LAMBERTIAN_ROUNDS = 4
 # Distances from the object center, in object radii, at which point and area light candidates are placed:
 # from just above the surface (1.1) to nearly directional (100).
 DISTANCE_LADDER = (1.1, 1.5, 2.5, 5.0, 20.0, 100.0)
-# Lights after the first draw random directions; at the ladder's extremes most of those are useless.
-SECONDARY_DISTANCES = (2.5, 5.0)
 # Shininess values crossed with every candidate geometry when n is free and there is a specular term.
 SHININESS_LADDER = (8.0, 64.0, 512.0)
+# Candidate light directions lie within this angle of the camera side (a light further behind the object
+# lights too little of what the camera sees to be found by a grid).
+SEARCH_CONE_DEG = 150.0
+# Two candidate lights of one kind closer than this (and within one distance rung) are one basin.
+BASIN_DEG = 20.0
 # Candidates are scored in chunks of this many (bounded memory: chunk x materials x lights images at once).
 _SCORE_CHUNK = 8
 
@@ -90,49 +90,23 @@ def closed_form_directions(problem: Problem) -> tuple[jnp.ndarray, jnp.ndarray]:
     return direction, jnp.where(jnp.linalg.norm(highlight) > 0, highlight, camera_side)
 
 
-def fibonacci_directions(count: int, around: jnp.ndarray, max_angle_deg: float = 100.0) -> jnp.ndarray:
-    """``count`` near-uniform unit directions ``(count, 3)`` within ``max_angle_deg`` of unit ``around``."""
+def fibonacci_directions(count: int, around: jnp.ndarray, max_angle_deg: float = 100.0,
+                         turn: float = 0.0) -> jnp.ndarray:
+    """``count`` near-uniform unit directions ``(count, 3)`` within ``max_angle_deg`` of unit ``around``,
+    turned about it by ``turn`` full turns."""
     around = safe_normalize(jnp.asarray(around))
     dtype = around.dtype
     i = jnp.arange(count, dtype=dtype) + 0.5
     cos_max = np.cos(np.radians(max_angle_deg))
     cos_theta = 1.0 - (1.0 - cos_max) * i / count
     sin_theta = jnp.sqrt(jnp.clip(1.0 - cos_theta ** 2, 0.0, None))
-    phi = np.pi * (1.0 + 5 ** 0.5) * i
+    phi = np.pi * (1.0 + 5 ** 0.5) * i + 2.0 * np.pi * turn
     local = jnp.stack([sin_theta * jnp.cos(phi), sin_theta * jnp.sin(phi), cos_theta], axis=1)
     helper = jnp.where(jnp.abs(around[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], dtype),
                        jnp.array([0.0, 1.0, 0.0], dtype))
     e1 = safe_normalize(helper - jnp.dot(helper, around) * around)
     e2 = jnp.cross(around, e1)
     return local @ jnp.stack([e1, e2, around])
-
-
-def closed_form_slots(kinds: tuple[str, ...]) -> int:
-    """How many entries of the direction table come from the closed form (two directions, each at every
-    rung of the distance ladder when light 0 has a position)."""
-    return 2 * (len(DISTANCE_LADDER) if kinds and kinds[0] != "directional" else 1)
-
-
-@functools.lru_cache(maxsize=64)
-def candidate_plan(kinds: tuple[str, ...], count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Host data of the candidate set: per candidate and light, an index into the direction table
-    (closed-form slots, then ``count`` Fibonacci directions) and a rung of that light's distance ladder.
-
-    Light 0 tries the closed-form directions first (each at every rung when it has a position: the solver
-    cannot walk a point light from 2.5 radii to just above the surface or out to 100 radii, but the
-    closed-form intensities score each rung); later lights draw seeded random directions at the secondary
-    distances.
-    """
-    slots = closed_form_slots(kinds) + count
-    rng = np.random.default_rng(seed)
-    picks = np.zeros((count, len(kinds)), np.int32)
-    rungs = np.zeros((count, len(kinds)), np.int32)
-    for candidate in range(count):
-        for index in range(len(kinds)):
-            picks[candidate, index] = (candidate if index == 0 else int(rng.integers(slots))) % slots
-            ladder = DISTANCE_LADDER if index == 0 else SECONDARY_DISTANCES
-            rungs[candidate, index] = candidate % len(ladder)
-    return picks, rungs
 
 
 def place_light(template, direction: jnp.ndarray, distance: jnp.ndarray, center: jnp.ndarray):
@@ -151,26 +125,258 @@ def place_light(template, direction: jnp.ndarray, distance: jnp.ndarray, center:
                      samples_per_side=template.samples_per_side)
 
 
-def candidate_rigs(problem: Problem, template: LightRig, count: int, seed: int) -> LightRig:
-    """``count`` candidate rigs stacked along a leading axis (unit intensities, ``template``'s ambient):
-    module docstring, steps 1-3."""
-    kinds = template.kinds
+def light_direction_table(problem: Problem, count: int, seed: int) -> jnp.ndarray:
+    """``(2 + count, 3)`` unit directions from the object toward candidate lights: the two closed-form
+    directions, then a Fibonacci set of ``count`` within `SEARCH_CONE_DEG` of the camera side, turned about
+    the camera-side axis by a ``seed``-dependent angle (so another seed samples between the same rings)."""
     lambertian, highlight = closed_form_directions(problem)
     valid = problem.valid[:, None]
     camera_side = safe_normalize(jnp.sum(problem.gbuffer.surface.view_dir * valid, axis=0))
-    repeat = closed_form_slots(kinds) // 2
-    table = jnp.concatenate([jnp.repeat(jnp.stack([lambertian, highlight]), repeat, axis=0),
-                             fibonacci_directions(count, camera_side)])
-    picks, rungs = candidate_plan(kinds, count, seed)
+    grid = fibonacci_directions(count, camera_side, SEARCH_CONE_DEG, turn=0.618034 * seed)
+    return jnp.concatenate([jnp.stack([lambertian, highlight]), grid])
+
+
+def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
+    """Approximately ``argmin_x 0.5 x^T G x - x^T r`` subject to ``x >= 0``, batched over leading axes of
+    ``gram (..., n, n)`` and ``rhs (..., n)``, for small ``n`` (the intensities of a few lights and the
+    ambient term).
+
+    Active-set removal: solve on the active columns, drop those that came out negative, repeat (``n``
+    rounds, static). Exact whenever the optimum's zero set is found by removal alone, which is the case met
+    here (a candidate light that would need a negative intensity is switched off); the other columns are
+    then the exact least-squares optimum on their set. Columns are equilibrated first (a light 100 radii
+    away at unit intensity gives a column ~1e4 times smaller than the ambient one; in float32 the raw
+    normal equations, condition ~1e8, returned garbage), and a zero column (a light that reaches no pixel)
+    keeps scale 1 and is driven to 0 by a small ridge.
+    """
+    n = gram.shape[-1]
+    diagonal = jnp.diagonal(gram, axis1=-2, axis2=-1)
+    scale = jnp.where(diagonal > 0, jnp.sqrt(jnp.where(diagonal > 0, diagonal, 1.0)), 1.0)
+    unit = gram / (scale[..., :, None] * scale[..., None, :])
+    b = rhs / scale
+    eye = jnp.eye(n, dtype=gram.dtype)
+    active = jnp.ones(rhs.shape, bool)
+    x = jnp.zeros_like(rhs)
+    for _ in range(n):
+        a = active.astype(gram.dtype)
+        system = unit * a[..., :, None] * a[..., None, :] + eye * (1.0 - a)[..., None, :] + 1e-6 * eye
+        x = jnp.where(active, jnp.linalg.solve(system, (b * a)[..., None])[..., 0], 0.0)
+        active = active & (x > 0)
+    x = jnp.where(jnp.all(jnp.isfinite(x), axis=-1, keepdims=True), x, 0.0)
+    return positive_part(x) / scale
+
+
+def _quadratic_cost(gram, rhs, target_square, x):
+    """``0.5 |A x - y|^2`` from ``G = A^T A``, ``r = A^T y`` and ``|y|^2`` (summed over the last axis of
+    ``x``)."""
+    return 0.5 * (target_square - 2.0 * jnp.sum(x * rhs, -1) + jnp.einsum("...i,...ij,...j->...", x, gram, x))
+
+
+class _Beam(eqx.Module):
+    """The search's partial rigs (leading axis: beam element). ``step`` lights are chosen so far."""
+
+    material: jnp.ndarray  # (B,) index into the stacked materials
+    remaining: jnp.ndarray  # (B, number of distinct kinds) lights of each kind still to place
+    kind: jnp.ndarray  # (B, K) kind index of the light chosen at each step (-1: not yet)
+    direction: jnp.ndarray  # (B, K, 3) its direction from the object center
+    rung: jnp.ndarray  # (B, K) its rung of DISTANCE_LADDER (0 for directional lights)
+    images: jnp.ndarray  # (B, P, 3, K + 1) weighted unit images of the chosen lights, the ambient last
+    cost: jnp.ndarray  # (B,) closed-form cost of the partial rig (inf: element not in use)
+
+
+def search_starts(problem: Problem, template: LightRig, materials: Material, usable: jnp.ndarray,
+                  fit_ambient: bool, beam: int, directions: int, seed: int):
+    """Greedy light-by-light search (matching pursuit with a beam) for starts of the nonlinear solve.
+
+    Every candidate light is one of `light_direction_table`'s directions (positioned kinds: at every rung of
+    `DISTANCE_LADDER`). Step ``s`` adds one light of a kind the rig still needs to each of the ``beam``
+    partial rigs, scores every addition exactly with closed-form non-negative intensities of *all* its
+    lights and the ambient term (the image is linear in them), and keeps the ``beam`` best additions that
+    are distinct basins (no two rigs whose lights all lie within `BASIN_DEG` and one distance rung of each
+    other). Step 0 starts from one empty rig per material (shininess rung) in ``materials`` (``usable``
+    marks the ones to use).
+
+    Why it works: for fixed geometry the best intensities are a small linear solve, so a light's basin is
+    found without any nonlinear search if a grid direction falls inside it (the grid spacing, ~20 degrees
+    at 64 directions, is well inside the basins of smooth shading); adding lights one at a time on what the
+    others leave unexplained finds a second light that one pass over pairs would need the square of the
+    grid to find. Where it can fail: two lights whose images are nearly collinear (same side, a few degrees
+    apart) are one basin to the grid and only the nonlinear solve can split them; a light whose image is
+    much fainter than the misfit of a grid-quantized brighter light is added in the wrong place at first
+    (the beam and the nonlinear solves of several starts are the remedy); shading that the model does not
+    have (cast shadows without the shadows effect) can make the truth score worse than a wrong rig.
+
+    Returns:
+        rigs stacked ``(beam,)`` (closed-form intensities, the template's fixed attributes), material index
+        ``(beam,)`` and the closed-form cost ``(beam,)`` (``inf`` where fewer distinct rigs exist).
+    """
+    dtype = problem.observed.dtype
+    kinds = template.kinds
+    num_lights = len(kinds)
+    table = light_direction_table(problem, directions, seed)
+    distinct_kinds = tuple(dict.fromkeys(kinds))
+    # The first template of each kind stands for every light of that kind while searching.
+    proxies = [template.lights[kinds.index(kind)] for kind in distinct_kinds]
+    ladder = jnp.asarray(DISTANCE_LADDER, dtype)
+    rungs = len(DISTANCE_LADDER)
+    counts = [table.shape[0] * (1 if kind == "directional" else rungs) for kind in distinct_kinds]
+    offsets = np.cumsum([0] + counts)
+    # Per candidate: kind index, direction and rung (host-known layout, device values).
+    cand_kind = jnp.asarray(np.concatenate([np.full(c, k) for k, c in enumerate(counts)]), jnp.int32)
+    cand_dir = jnp.concatenate([table if kind == "directional" else jnp.repeat(table, rungs, 0)
+                                for kind in distinct_kinds])
+    cand_rung = np.concatenate([np.zeros(c, np.int32) if kind == "directional" else np.tile(np.arange(rungs),
+                                                                                               c // rungs)
+                                for kind, c in zip(distinct_kinds, counts, strict=True)])
+    cand_rung = jnp.asarray(cand_rung, jnp.int32)
+    w = problem.weights
+    if fit_ambient:
+        target = problem.observed
+    else:
+        target = problem.observed - basis_images(problem, LightRig((), template.ambient),
+                                                 _take(materials, 0))[..., 0] * template.ambient.intensity
+    y = target * w
+    target_square = jnp.sum(y * y, axis=0)  # (3,)
+
+    def candidate_image(index, material_index):
+        """Weighted unit image ``(P, 3)`` of candidate ``index`` (any kind: computed for each, selected)
+        under material ``material_index``."""
+        material = _take(materials, material_index)
+        images = []
+        for proxy in proxies:
+            light = place_light(proxy, cand_dir[index], ladder[cand_rung[index]] * problem.length_scale,
+                                problem.center)
+            images.append(problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects))
+        picked = jnp.stack(images)[jnp.clip(cand_kind[index], 0, len(proxies) - 1)]
+        return picked * w
+
+    def kind_images(k, indices, material):
+        light = jax.vmap(lambda d, r: place_light(proxies[k], d, r * problem.length_scale, problem.center))(
+            cand_dir[indices], ladder[cand_rung[indices]])
+        return jax.vmap(lambda li: problem.exposure * shade_light(problem.gbuffer, li, material,
+                                                                  problem.effects))(light) * w
+
+    ambient_image = jax.vmap(lambda m: problem.exposure * shade_ambient(
+        problem.gbuffer, AmbientLight(jnp.ones(3, dtype)), m, problem.effects))(materials) * w  # (M, P, 3)
+    if not fit_ambient:
+        ambient_image = jnp.zeros_like(ambient_image)
+    m0 = jnp.arange(beam) % usable.shape[0]
+    images0 = jnp.zeros((beam,) + problem.observed.shape + (num_lights + 1,), dtype)
+    images0 = images0.at[..., -1].set(ambient_image[m0])
+    empty_cost = jnp.where((jnp.arange(beam) < usable.shape[0]) & usable[m0], 0.5 * jnp.sum(target_square),
+                           jnp.inf)
+    state = _Beam(material=m0, remaining=jnp.tile(jnp.asarray([kinds.count(k) for k in distinct_kinds],
+                                                              jnp.int32), (beam, 1)),
+                  kind=jnp.full((beam, num_lights), -1, jnp.int32),
+                  direction=jnp.zeros((beam, num_lights, 3), dtype),
+                  rung=jnp.zeros((beam, num_lights), jnp.int32),
+                  images=images0, cost=empty_cost)
+
+    def step(s, state):
+        fixed_gram = jnp.einsum("bpci,bpcj->bcij", state.images, state.images)  # (B, 3, K+1, K+1)
+        fixed_rhs = jnp.einsum("bpci,pc->bci", state.images, y)  # (B, 3, K+1)
+        costs = []
+        for k in range(len(proxies)):
+            indices = jnp.arange(offsets[k], offsets[k + 1])
+
+            def chunk_costs(chunk, k=k):
+                # (chunk, M, P, 3) images of these candidates under every material
+                imgs = jax.vmap(lambda m: kind_images(k, chunk, m), out_axes=1)(materials)
+                imgs = imgs[:, state.material]  # (chunk, B, P, 3): each beam element's material
+                cross = jnp.einsum("nbpc,bpci->nbci", imgs, state.images)  # (chunk, B, 3, K+1)
+                own = jnp.sum(imgs * imgs, axis=2)  # (chunk, B, 3)
+                rhs_c = jnp.einsum("nbpc,pc->nbc", imgs, y)
+                top = jnp.concatenate([jnp.broadcast_to(fixed_gram, cross.shape[:1] + fixed_gram.shape),
+                                       cross[..., :, None]], axis=-1)
+                bottom = jnp.concatenate([cross, own[..., None]], axis=-1)[..., None, :]
+                gram = jnp.concatenate([top, bottom], axis=-2)  # (chunk, B, 3, K+2, K+2)
+                rhs = jnp.concatenate([jnp.broadcast_to(fixed_rhs, cross.shape), rhs_c[..., None]], -1)
+                x = nonnegative_solve(gram, rhs)
+                return jnp.sum(_quadratic_cost(gram, rhs, target_square, x), axis=-1)  # (chunk, B)
+
+            chunks = indices.reshape(-1, 1) if indices.shape[0] % _SCORE_CHUNK else \
+                indices.reshape(-1, _SCORE_CHUNK)
+            costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, beam))
+        costs = jnp.concatenate(costs).T  # (B, C)
+        allowed = (jnp.take_along_axis(state.remaining, cand_kind[None, :], axis=1) > 0) \
+            & jnp.isfinite(state.cost)[:, None]
+        costs = jnp.where(allowed & jnp.isfinite(costs), costs, jnp.inf)
+        return _select_distinct(s, state, costs, cand_kind, cand_dir, cand_rung, candidate_image, beam)
+
+    state = jax.lax.fori_loop(0, num_lights, step, state)
+    return _beam_rigs(problem, template, materials, state, kinds, distinct_kinds, fit_ambient)
+
+
+def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, candidate_image,
+                     beam: int) -> _Beam:
+    """The ``beam`` best additions ``costs (B, C)`` that are distinct basins (see `search_starts`)."""
+    cos_basin = np.cos(np.radians(BASIN_DEG))
+    filled = jnp.arange(state.kind.shape[1]) < s  # (K,) slots chosen before this step
+
+    def near(kind_a, dir_a, rung_a, kind_b, dir_b, rung_b):
+        return (kind_a == kind_b) & (jnp.sum(dir_a * dir_b, -1) > cos_basin) & (jnp.abs(rung_a - rung_b) <= 1)
+
+    # Each partial rig keeps at most its share of the beam: otherwise the best partial rig's children fill
+    # it (a first light placed between two true ones, plus junk), and the partial rigs that hold a true
+    # light, whose quantized completions score worse, are lost.
+    parents = jnp.sum(jnp.isfinite(state.cost))
+    share = jnp.maximum(1, -(-beam // jnp.maximum(parents, 1)))
+
+    def pick(i, carry):
+        costs, children, new = carry
+        flat = jnp.argmin(costs)
+        parent, c = flat // costs.shape[1], flat % costs.shape[1]
+        cost = costs[parent, c]
+        ok = jnp.isfinite(cost)
+        children = children.at[parent].add(1)
+        kind = state.kind[parent].at[s].set(cand_kind[c])
+        direction = state.direction[parent].at[s].set(cand_dir[c])
+        rung = state.rung[parent].at[s].set(cand_rung[c])
+        # Suppress every addition whose rig lies within one basin of the picked rig (itself included).
+        chosen = jnp.arange(kind.shape[0]) <= s
+
+        def covered(kinds_x, dirs_x, rungs_x):  # (..., ) each light (kind, dir, rung) near a picked light
+            return jnp.any(near(kinds_x[..., None], dirs_x[..., None, :], rungs_x[..., None], kind, direction,
+                                rung) & chosen, axis=-1)
+        parent_near = jnp.all(covered(state.kind, state.direction, state.rung) | ~filled, axis=1)  # (B,)
+        candidate_near = covered(cand_kind, cand_dir, cand_rung)  # (C,)
+        costs = jnp.where(parent_near[:, None] & candidate_near[None, :], jnp.inf, costs)
+        costs = jnp.where((children >= share)[:, None], jnp.inf, costs)
+        material = state.material[parent]
+        image = candidate_image(c, material)
+        remaining = state.remaining[parent].at[cand_kind[c]].add(-1)
+        element = (material, remaining, kind, direction, rung,
+                   state.images[parent].at[..., s].set(image), jnp.where(ok, cost, jnp.inf))
+        new = jax.tree_util.tree_map(lambda store, value: store.at[i].set(value), new, element)
+        return costs, children, new
+
+    new = (state.material, state.remaining, state.kind, state.direction, state.rung, state.images, state.cost)
+    _, _, new = jax.lax.fori_loop(0, beam, pick, (costs, jnp.zeros(beam, jnp.int32), new))
+    return _Beam(*new)
+def _take(tree, index):
+    return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def _beam_rigs(problem: Problem, template: LightRig, materials: Material, state: _Beam, kinds, distinct_kinds,
+               fit_ambient: bool):
+    """The beam's rigs in the template's light order (the ``r``-th light of a kind is the ``r``-th one of
+    that kind the search chose), with closed-form intensities and costs from the residuals themselves."""
+    ladder = jnp.asarray(DISTANCE_LADDER, problem.observed.dtype)
     lights = []
     for index, light in enumerate(template.lights):
-        ladder = np.asarray(DISTANCE_LADDER if index == 0 else SECONDARY_DISTANCES)
-        distances = jnp.asarray(ladder[rungs[:, index]], table.dtype) * problem.length_scale
-        directions = table[picks[:, index]]
-        lights.append(jax.vmap(lambda d, r, light=light: place_light(light, d, r, problem.center))(directions,
-                                                                                                    distances))
-    ambient = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), template.ambient)
-    return LightRig(lights, ambient)
+        rank = kinds[:index].count(kinds[index])
+        is_kind = state.kind == distinct_kinds.index(kinds[index])  # (B, K)
+        slot = jnp.argmax(is_kind & (jnp.cumsum(is_kind, axis=1) - 1 == rank), axis=1)  # (B,)
+        direction = jnp.take_along_axis(state.direction, slot[:, None, None], axis=1)[:, 0]
+        rung = jnp.take_along_axis(state.rung, slot[:, None], axis=1)[:, 0]
+        lights.append(jax.vmap(lambda d, r, light=light: place_light(
+            light, safe_normalize(d), ladder[r] * problem.length_scale, problem.center))(direction, rung))
+    beam = state.cost.shape[0]
+    ambient = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (beam,) + x.shape), template.ambient)
+    starts = _take(materials, state.material)
+    rigs, cost = jax.vmap(lambda rig, material: solve_intensities(problem, rig, material, fit_ambient))(
+        LightRig(lights, ambient), starts)
+    return rigs, state.material, jnp.where(jnp.isfinite(state.cost), cost, jnp.inf)
 
 
 def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.ndarray:
@@ -203,16 +409,7 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     b = target * w
     gram = jnp.einsum("pck,pcl->ckl", A, A)
     rhs = jnp.einsum("pck,pc->ck", A, b)
-    # Equilibrate before solving: a light 100 radii away at unit intensity gives a column ~1e4 times smaller
-    # than the ambient one, and in float32 the raw normal equations (condition ~1e8) returned garbage
-    # intensities, so the candidates nearest the truth scored worst. A column the light never reaches (zero)
-    # keeps scale 1 and the ridge sends its intensity to 0.
-    diagonal = jnp.diagonal(gram, axis1=1, axis2=2)  # (3, K[+1])
-    scale = jnp.where(diagonal > 0, jnp.sqrt(jnp.where(diagonal > 0, diagonal, 1.0)), 1.0)
-    unit_gram = gram / (scale[:, :, None] * scale[:, None, :])
-    ridge = 1e-6 * jnp.eye(gram.shape[-1], dtype=gram.dtype)
-    solution = jnp.linalg.solve(unit_gram + ridge, (rhs / scale)[..., None])[..., 0] / scale  # (3, K[+1])
-    solution = positive_part(solution)
+    solution = nonnegative_solve(gram, rhs)  # (3, K[+1])
     model = jnp.einsum("pck,ck->pc", basis, solution) + fixed_ambient
     cost = 0.5 * jnp.sum(((model - problem.observed) * w) ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)

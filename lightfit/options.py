@@ -41,15 +41,21 @@ class FitOptions:
             errors are statistically nothing, while tighter settings in float32 never trigger (rounding noise
             in a converged step is ~1e-4) and the solver would run to ``max_steps``.
         max_steps: solver step cap (per solve).
-        n_starts: at most this many of the best-scored closed-form candidates are solved. The best is solved
-            first; the next ones only while the fit so far is not adequate (`lightfit.engine`: its misfit
+        n_starts: starts of the nonlinear solve. The search (`lightfit.init.search_starts`) keeps twice as
+            many distinct rigs; the best is solved first, and with several lights the first ``n_starts``;
+            the next ones (up to ``2 n_starts``) only while the fit so far is not adequate (its misfit
             ratio is above ``search_misfit``), so an easy capture costs one solve.
-        n_candidates: closed-form candidate geometries scored (each crossed with a few shininess values).
+        n_candidates: candidate light directions of the search's grid (a Fibonacci set over the camera side;
+            point and area lights at every rung of a distance ladder, all crossed with a few shininess
+            values); 64 puts a grid direction within ~12 degrees of any light.
         search_misfit: the misfit ratio (reduced chi-square with a noise model; without one, the residual
             variance over the noise variance estimated from neighbouring pixels) above which further starts
             are solved; ``None`` (default) is three standard deviations of a reduced chi-square above 1,
             ``1 + 3 sqrt(2 / nfree)``: an answer the data contradict is never accepted as the only start
             (a real photo that no start fits to its noise level is searched with every start).
+        accept_chi2: with a noise model, a reduced chi-square (without the robust loss) above this is not
+            an acceptable fit: the status says ``inadequate`` and ``success`` is false, however cleanly the
+            solver stopped.
         robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on whitened residuals, for outliers such as
             unmodelled shadows; ``robust_scale`` is its transition in units of the noise standard deviation.
         reweight: with a known shot-noise term, recompute the weights at the fitted model and solve again
@@ -65,8 +71,9 @@ class FitOptions:
     atol: float | None = None
     max_steps: int = 100
     n_starts: int = 4
-    n_candidates: int = 48
+    n_candidates: int = 64
     search_misfit: float | None = None
+    accept_chi2: float = 2.0
     robust: str | None = None
     robust_scale: float = 3.0
     reweight: bool = True
@@ -85,6 +92,8 @@ class FitOptions:
                                     f"got {self.robust!r}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
+        if not self.accept_chi2 > 0:
+            raise InvalidSceneError(f"fit: accept_chi2 must be > 0, got {self.accept_chi2}")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
 

@@ -34,7 +34,6 @@ _UNLIT_FRACTION = 0.005  # a light that lights fewer of the visible pixels than 
 _COINCIDENT_DEG = 3.0  # lights closer than this (seen from the object) "nearly coincide"
 _LOOSE_SHININESS = 0.5  # relative standard error of n above which the highlight does not constrain it
 _HIGH_CORRELATION = 0.99
-_BAD_REDUCED_CHI2 = 2.0
 # A light is "not detected" when switching it off raises chi-square by less than this: the 99.9% point of
 # chi-square with 6 degrees of freedom (its 3 intensities and up to 3 geometry parameters vanish with it).
 _UNDETECTED_DELTA_CHI2 = 22.46
@@ -84,7 +83,7 @@ def _intensity_correlation(names, correlation, i: int, j: int) -> float:
 
 
 def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, std, constrained, correlation,
-           reduced_chi2, noise_known: bool) -> tuple[str, ...]:
+           reduced_chi2, noise_known: bool, accept_chi2: float) -> tuple[str, ...]:
     """Identifiability warnings in plain words, from the engine's numbers (host formatting only)."""
     flags = []
     explained = set()
@@ -171,10 +170,22 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                 flags.append(f"{names[i]} and {names[j]} are almost fully correlated "
                              f"(rho = {correlation[i, j]:+.3f}):"
                              " only a combination of them is constrained")
-    if noise_known and reduced_chi2 > _BAD_REDUCED_CHI2:
+    if noise_known and reduced_chi2 > accept_chi2:
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
                      "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
     return tuple(flags)
+
+
+def inadequacy(numbers: dict, options, noise_known: bool) -> str:
+    """The status of a converged fit that `lightfit.engine.verdict` did not accept, in words."""
+    reduced = float(numbers["reduced_chi2_plain"])
+    if noise_known and reduced > options.accept_chi2:
+        return (f"inadequate: reduced chi-square {reduced:.3g} with a known noise model (accepted up to "
+                f"{options.accept_chi2:g}) after {int(numbers['starts'])} starts: the data contradict the "
+                "fitted rig")
+    return (f"inadequate: a start of the search scored a cost of {float(numbers['best_start_cost']):.4g}, "
+            f"below the solution's {float(numbers['solution_start_cost']):.4g}: a better basin was not "
+            "reached")
 
 
 def _finite_tree(tree):
@@ -199,11 +210,14 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
     chi2 = float(numbers["chi2"])
     reduced = chi2 / nfree
     status, success = status_text(int(numbers["status"]))
+    if success and not bool(numbers["adequate"]):
+        status, success = inadequacy(numbers, options, noise_known), False
     history = None
     if options.record_history:
         history = np.asarray(numbers["history"], np.float64)[:int(numbers["history_length"])]
     if bool(numbers["finite"]) and np.all(np.isfinite(values)) and np.all(np.isfinite(covariance)):
-        flags = _flags(numbers, free, rig, names, values, std, constrained, correlation, reduced, noise_known)
+        flags = _flags(numbers, free, rig, names, values, std, constrained, correlation, reduced, noise_known,
+                       options.accept_chi2)
     else:
         # Keep the result free of NaN/Inf: zeros with a status and a flag that say what happened.
         status, success = "non-finite values met", False
@@ -235,8 +249,13 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     for solutions found by other means (tests, Monte-Carlo studies)."""
     numbers = jax.device_get(_assess_jit(problem, free, rig, material, dataclasses.replace(
         options, record_history=False)))
+    ndata = int(numbers["ndata"])
+    reduced = float(numbers["chi2_plain"]) / max(ndata - free.size, 1)
+    # Adequacy here is the noise test alone (no search was run to compare basins with).
     numbers = dict(numbers, status=status_index, steps=steps, starts=starts,
-                   center=np.asarray(problem.center))
+                   center=np.asarray(problem.center),
+                   adequate=not (problem.noise_known and reduced > options.accept_chi2),
+                   reduced_chi2_plain=reduced, best_start_cost=np.inf, solution_start_cost=np.inf)
     result = result_from_output(numbers, free, options=dataclasses.replace(options, record_history=False),
                                 noise_known=problem.noise_known,
                                 precision=str(np.dtype(problem.observed.dtype)),

@@ -113,15 +113,15 @@ def test_misfit_ratio_tells_noise_from_misfit(sphere):
     assert ratios["unknown", "wrong"] > 10 and ratios["known", "wrong"] > 10, ratios
 
 
-def test_easy_capture_costs_one_solve_and_matches_a_four_start_search(sphere):
+def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
     """An easy capture stops after the best-scored start (its fit is adequate), and gives the same answer as
-    solving all four starts would (the forced search: ``search_misfit`` tiny)."""
+    solving every start of the search would (the forced search: ``search_misfit`` tiny)."""
     observation, noise = photograph(sphere, PHONG, TRUTH, camera(48), seed=5)
     quick = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise)
     full = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise,
                                options=lf.FitOptions(search_misfit=1e-6))
     assert quick.success and full.success
-    assert quick.starts == 1 and full.starts == 4
+    assert quick.starts == 1 and full.starts == 2 * lf.FitOptions().n_starts  # with the reserve
     assert quick.chi2 == pytest.approx(full.chi2, rel=1e-4)
     assert lf.angle_between_deg(quick.rig.lights[0].direction, full.rig.lights[0].direction) \
         < 0.1 * quick.direction_std_deg[0]

@@ -1,0 +1,106 @@
+"""The global search and the adequacy verdict (`lightfit.init.search_starts`, `lightfit.engine.verdict`).
+
+* `nonnegative_solve` (the search's closed-form intensities) against SciPy's NNLS;
+* multi-light captures that the old candidate search fitted in a wrong basin and called ``converged``
+  reach the global basin (cost within the 99.9% chi-square quantile of the cost at the true rig);
+* a fit the data contradict is never a success: with a known noise model and too few lights the status
+  says ``inadequate`` with the reduced chi-square, ``success`` is false and ``lightfit fit`` exits 1;
+* a small subset of the randomized recovery suite (`benchmarks/recovery.py`; the full run is a benchmark).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lightfit as lf
+from lightfit.init import nonnegative_solve
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+recovery = pytest.importorskip("benchmarks.recovery", reason="benchmarks/ is part of the repository")
+scipy_optimize = pytest.importorskip("scipy.optimize")
+
+SIZE = 48
+
+
+def test_nonnegative_solve_matches_scipy_nnls():
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(200):
+        n = int(rng.integers(2, 6))
+        a = rng.normal(size=(40, n)) + (rng.uniform() < 0.5) * 2.0  # some positively correlated designs
+        x_true = rng.normal(size=n)  # about half the true coefficients negative: constraints bind
+        b = a @ x_true + 0.1 * rng.normal(size=40)
+        expected, _ = scipy_optimize.nnls(a, b)
+        gram, rhs = a.T @ a, a.T @ b
+        x = np.asarray(nonnegative_solve(jnp.asarray(gram, jnp.float32), jnp.asarray(rhs, jnp.float32)))
+        assert np.all(x >= 0)
+        cost, best = np.sum((a @ x - b) ** 2), np.sum((a @ expected - b) ** 2)
+        worst = max(worst, (cost - best) / best)
+    assert worst < 0.02, f"worst relative excess cost over NNLS {worst:.3g}"
+
+
+def _case(placements, *, scene="sphere", specular=False, shininess=1.0, bits=16, views=1, seed=1):
+    return recovery.Case(index=0, scene=scene, placements=placements, placement_notes="", specular=specular,
+                         shininess=shininess, ks=0.3 if specular else 0.0, views=views, bits=bits, size=SIZE,
+                         noise=0.005, seed=seed)
+
+
+@pytest.mark.parametrize("case", [
+    # The issue's first report: one directional and one point light, Phong n = 40, 16-bit linear.
+    _case((("directional", 35.0, 0.0, 1.0, 4.0, 0.8), ("point", 55.0, 120.0, 0.7, 3.0, 0.8)),
+          specular=True, shininess=40.0),
+    # Two diffuse directional lights on the ellipsoid, 8-bit sRGB.
+    _case((("directional", 20.0, 30.0, 1.0, 4.0, 0.8), ("directional", 60.0, 200.0, 0.6, 4.0, 0.8)),
+          scene="ellipsoid", bits=8),
+], ids=["directional+point-phong", "two-directional-ellipsoid"])
+def test_multi_light_fits_reach_the_global_basin(case):
+    row = recovery.run_case(case)
+    assert row["global_basin"], row
+    assert row["success"], row
+    assert row["max_angle_deg"] < 2.0, row
+    assert row["max_sigma"] < 6.0, row
+
+
+def _two_light_capture(tmp_path):
+    from data_synth.suite import write_spec
+
+    spec = recovery._spec(_case((("directional", 25.0, 0.0, 1.0, 4.0, 0.8),
+                                 ("directional", 60.0, 180.0, 0.8, 4.0, 0.8)), bits=16))
+    return write_spec(spec, tmp_path / "two_lights")
+
+
+def test_a_fit_the_data_contradict_is_not_a_success(tmp_path):
+    capture = lf.read_capture(_two_light_capture(tmp_path))
+    result = lf.fit(capture, kinds=("directional",))  # one light for two: no basin explains the photo
+    assert result.status.startswith("inadequate: reduced chi-square"), result.status
+    assert not result.success
+    assert result.reduced_chi2 > lf.FitOptions().accept_chi2
+    assert f"{result.reduced_chi2:.3g}" in result.status
+
+
+def test_cli_exits_1_on_an_inadequate_fit(tmp_path, capsys):
+    from lightfit.cli import main
+
+    folder = _two_light_capture(tmp_path)
+    out = tmp_path / "out"
+    code = main(["fit", str(folder), "--rig", "directional:1", "--out", str(out), "--no-plots", "--no-cache"])
+    assert code == 1
+    report = json.loads(next(out.rglob("result.json")).read_text())
+    assert report["success"] is False and "inadequate" in report["status"]
+
+
+@pytest.mark.parametrize("index", [0, 1, 2, 3])
+def test_randomized_recovery_subset(index):
+    """Cases of the randomized suite (one or two lights, small images): global basin, and never a wrong
+    answer reported as success."""
+    cases = [c for c in recovery.draw_cases(60, seed=7, size=SIZE) if len(c.placements) <= 2
+             and c.scene in ("sphere", "ellipsoid")]
+    row = recovery.run_case(cases[index])
+    assert not row["wrong_success"], row
+    assert row["global_basin"], row
