@@ -6,8 +6,8 @@ only or Phong with ``n`` log-uniform in 1..1000, sphere / ellipsoid / torus / bl
 16-bit linear files with shot and read noise; light placements uniform within 75 degrees of the camera,
 and on purpose some near the terminator (80-88 degrees) and some on the same side as the light before them
 (10-25 degrees apart). Each is rendered by data_synth and fitted by `lightfit.fit_problem` with the default
-`FitOptions` and no guess; the material (kd, ks) and the area lights' size are known inputs, the shininess
-starts from 20.
+`FitOptions` and no guess; the material (kd, ks) and the area lights' size and orientation are known inputs
+(a fit holds them), the shininess starts from 20.
 
 Per scene it records the chi-square of the fit and of the true rig, both with weights from the noise model at
 the true image (so they are comparable), and calls the fit *global* when ``chi2_fit - chi2_true`` is within
@@ -113,12 +113,12 @@ def _spec(case: Case):
 
 
 def _template(light):
-    """What a fit knows of a light: its kind and fixed attributes (an area light's size and samples), not its
-    place (the normal zero: the light faces the object)."""
+    """What a fit knows of a light: its kind and fixed attributes (an area light's size, samples and
+    orientation, which a fit holds), not its place."""
     import lightfit as lf
 
     if light.kind == "area":
-        return lf.AreaLight(center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 0.0), size=light.size,
+        return lf.AreaLight(center=(0.0, 0.0, 0.0), normal=light.normal, size=light.size,
                             samples_per_side=light.samples_per_side)
     return None
 
