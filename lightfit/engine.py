@@ -132,7 +132,7 @@ class EngineOutput(eqx.Module):
             (no robust loss) with that light switched off.
         finite: residuals and Jacobian finite at the solution.
         adequate: the solution is acceptable apart from the solver's stop (`verdict`): with a noise model its
-            reduced chi-square (``reduced_chi2_plain``) is at most ``FitOptions.accept_chi2``, and no start
+            reduced chi-square (``reduced_chi2_plain``) is at most ``FitOptions.reduced_chi2_limit``, no start
             of the search scored better (``best_start_cost`` against ``solution_start_cost``, closed-form
             costs on the scoring subset).
         start_costs: ``(n_starts,)`` closed-form costs of the starts (``inf`` for starts not available).
@@ -367,9 +367,9 @@ def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: 
     """Whether the solution is *adequate*, apart from whether the solver stopped cleanly.
 
     Not adequate when (a) with a noise model, the reduced chi-square (without the robust loss) is above
-    ``options.accept_chi2``: the data contradict the model at the solution; or (b) a start of the search
-    scored a closed-form cost more than 2% below the solution's own closed-form cost on the same pixels
-    and weights: a better basin exists that the solves did not reach.
+    ``options.reduced_chi2_limit(nfree)`` (by default the 99.9% quantile: the data contradict the model at
+    the solution); or (b) a start of the search scored a closed-form cost more than 2% below the solution's
+    own closed-form cost on the same pixels and weights: a better basin exists that the solves did not reach.
 
     Returns ``adequate``, ``reduced_chi2_plain``, ``best_start_cost`` and ``solution_start_cost``.
     """
@@ -379,7 +379,8 @@ def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: 
     _, own = initial.solve_intensities(problem, rig, material, free.ambient)
     best_start = jnp.min(jnp.where(jnp.isfinite(start_costs), start_costs, jnp.inf))
     better_basin = best_start < 0.98 * own
-    fits_noise = (reduced <= options.accept_chi2) if member.problem.noise_known else jnp.array(True)
+    fits_noise = (reduced <= options.reduced_chi2_limit(nfree)) if member.problem.noise_known \
+        else jnp.array(True)
     return dict(adequate=fits_noise & ~better_basin, reduced_chi2_plain=reduced, best_start_cost=best_start,
                 solution_start_cost=own)
 
@@ -476,8 +477,9 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
              jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0))
 
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
-    threshold = (1.0 + 3.0 * jnp.sqrt(2.0 / nfree) if options.search_misfit is None
-                 else jnp.asarray(options.search_misfit, dtype))
+    threshold = (options.reduced_chi2_limit(nfree) if options.search_misfit is None
+                 else options.search_misfit)
+    threshold = jnp.asarray(threshold, dtype)
     # With several lights an adequate fit can still be one of several equally good splits of the light
     # between them (two lights 1 deg apart: one bright, one parked dim 30 deg away, at the same chi-square
     # as a close pair): the first n_starts starts are all solved and the best kept, and the flags judge the

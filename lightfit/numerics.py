@@ -136,3 +136,14 @@ def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..
     pdf_difference = jnp.where(squares >= 0, -_normal_pdf(a) * shrink, _normal_pdf(b) * shrink)
     truncated = x * inside + s * pdf_difference
     return jnp.where(noisy, truncated / ndtr(b), jnp.clip(x, 0.0, upper))
+
+
+# z of the standard normal's 0.999 quantile (the acceptance test's level).
+_Z_999 = 3.090232306167813
+
+
+def chi2_quantile_999(dof: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """The 0.999 quantile of a chi-square with ``dof`` degrees of freedom, by the Wilson–Hilferty cube
+    approximation (relative error below 2% at ``dof >= 3``, below 0.1% at ``dof >= 100``; device code)."""
+    dof = jnp.maximum(jnp.asarray(dof, jnp.result_type(float)), 1.0)
+    return dof * (1.0 - 2.0 / (9.0 * dof) + _Z_999 * jnp.sqrt(2.0 / (9.0 * dof))) ** 3

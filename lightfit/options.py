@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
+from lightfit.numerics import chi2_quantile_999
 from lightfit.scene import InvalidSceneError
 
 SolverName = Literal["lm", "gn", "dogleg", "bfgs"]
@@ -50,12 +51,17 @@ class FitOptions:
             values); 64 puts a grid direction within ~12 degrees of any light.
         search_misfit: the misfit ratio (reduced chi-square with a noise model; without one, the residual
             variance over the noise variance estimated from neighbouring pixels) above which further starts
-            are solved; ``None`` (default) is three standard deviations of a reduced chi-square above 1,
-            ``1 + 3 sqrt(2 / nfree)``: an answer the data contradict is never accepted as the only start
-            (a real photo that no start fits to its noise level is searched with every start).
-        accept_chi2: with a noise model, a reduced chi-square (without the robust loss) above this is not
-            an acceptable fit: the status says ``inadequate`` and ``success`` is false, however cleanly the
-            solver stopped.
+            are solved; ``None`` (default) is the acceptance limit `reduced_chi2_limit` (``accept_chi2``):
+            an answer the data contradict is never accepted as the only start (a real photo that no start
+            fits to its noise level is searched with every start).
+        accept_chi2: with a noise model, the largest reduced chi-square (without the robust loss) of an
+            acceptable fit; above it the status says ``inadequate`` and ``success`` is false, however cleanly
+            the solver stopped. ``None`` (default) is the test the noise model implies: the 99.9% quantile of
+            a chi-square with ``ndata - nvarys`` degrees of freedom (about ``1 + 3.1 sqrt(2 / nfree)``), so
+            an answer the data contradict at p < 0.001 is never a success. Photos with effects the model
+            lacks (interreflections, a non-Phong surface) fit above it even in the right basin: give a
+            looser value (e.g. 2) and read the flags.
+            See `reduced_chi2_limit`.
         robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on whitened residuals, for outliers such as
             unmodelled shadows; ``robust_scale`` is its transition in units of the noise standard deviation.
         reweight: with a known shot-noise term, recompute the weights at the fitted model and solve again
@@ -73,7 +79,7 @@ class FitOptions:
     n_starts: int = 4
     n_candidates: int = 64
     search_misfit: float | None = None
-    accept_chi2: float = 2.0
+    accept_chi2: float | None = None
     robust: str | None = None
     robust_scale: float = 3.0
     reweight: bool = True
@@ -92,10 +98,18 @@ class FitOptions:
                                     f"got {self.robust!r}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
-        if not self.accept_chi2 > 0:
+        if self.accept_chi2 is not None and not self.accept_chi2 > 0:
             raise InvalidSceneError(f"fit: accept_chi2 must be > 0, got {self.accept_chi2}")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
+
+    def reduced_chi2_limit(self, nfree):
+        """The largest acceptable reduced chi-square for ``nfree`` degrees of freedom (see ``accept_chi2``);
+        jnp, so device code and host formatting share it."""
+        if self.accept_chi2 is not None:
+            return jnp.asarray(self.accept_chi2, jnp.result_type(float))
+        nfree = jnp.maximum(jnp.asarray(nfree, jnp.result_type(float)), 1.0)
+        return chi2_quantile_999(nfree) / nfree
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

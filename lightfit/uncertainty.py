@@ -83,7 +83,7 @@ def _intensity_correlation(names, correlation, i: int, j: int) -> float:
 
 
 def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, std, constrained, correlation,
-           reduced_chi2, noise_known: bool, accept_chi2: float) -> tuple[str, ...]:
+           reduced_chi2, noise_known: bool, limit: float) -> tuple[str, ...]:
     """Identifiability warnings in plain words, from the engine's numbers (host formatting only)."""
     flags = []
     explained = set()
@@ -170,18 +170,19 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                 flags.append(f"{names[i]} and {names[j]} are almost fully correlated "
                              f"(rho = {correlation[i, j]:+.3f}):"
                              " only a combination of them is constrained")
-    if noise_known and reduced_chi2 > accept_chi2:
+    if noise_known and reduced_chi2 > limit:
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
                      "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
     return tuple(flags)
 
 
-def inadequacy(numbers: dict, options, noise_known: bool) -> str:
+def inadequacy(numbers: dict, options, noise_known: bool, nfree: int) -> str:
     """The status of a converged fit that `lightfit.engine.verdict` did not accept, in words."""
     reduced = float(numbers["reduced_chi2_plain"])
-    if noise_known and reduced > options.accept_chi2:
+    limit = float(options.reduced_chi2_limit(nfree))
+    if noise_known and reduced > limit:
         return (f"inadequate: reduced chi-square {reduced:.3g} with a known noise model (accepted up to "
-                f"{options.accept_chi2:g}) after {int(numbers['starts'])} starts: the data contradict the "
+                f"{limit:.3g}) after {int(numbers['starts'])} starts: the data contradict the "
                 "fitted rig")
     return (f"inadequate: a start of the search scored a cost of {float(numbers['best_start_cost']):.4g}, "
             f"below the solution's {float(numbers['solution_start_cost']):.4g}: a better basin was not "
@@ -211,13 +212,13 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
     reduced = chi2 / nfree
     status, success = status_text(int(numbers["status"]))
     if success and not bool(numbers["adequate"]):
-        status, success = inadequacy(numbers, options, noise_known), False
+        status, success = inadequacy(numbers, options, noise_known, nfree), False
     history = None
     if options.record_history:
         history = np.asarray(numbers["history"], np.float64)[:int(numbers["history_length"])]
     if bool(numbers["finite"]) and np.all(np.isfinite(values)) and np.all(np.isfinite(covariance)):
         flags = _flags(numbers, free, rig, names, values, std, constrained, correlation, reduced, noise_known,
-                       options.accept_chi2)
+                       float(options.reduced_chi2_limit(nfree)))
     else:
         # Keep the result free of NaN/Inf: zeros with a status and a flag that say what happened.
         status, success = "non-finite values met", False
@@ -254,7 +255,8 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     # Adequacy here is the noise test alone (no search was run to compare basins with).
     numbers = dict(numbers, status=status_index, steps=steps, starts=starts,
                    center=np.asarray(problem.center),
-                   adequate=not (problem.noise_known and reduced > options.accept_chi2),
+                   adequate=not (problem.noise_known
+                                 and reduced > float(options.reduced_chi2_limit(max(ndata - free.size, 1)))),
                    reduced_chi2_plain=reduced, best_start_cost=np.inf, solution_start_cost=np.inf)
     result = result_from_output(numbers, free, options=dataclasses.replace(options, record_history=False),
                                 noise_known=problem.noise_known,
