@@ -29,6 +29,7 @@ import numpy as np
 
 from lightfit.effects import Effects
 from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices
+from lightfit.numerics import chi2_quantile_999
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters
 from lightfit.problem import Observation, Problem, build_problem
@@ -382,6 +383,14 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), pe
     Returns:
         Per capture: a `FitResult` (a list of them, one per image, with ``per_image``) or an exception.
     """
+    if isinstance(kinds, str) and kinds == "auto":  # one selection per capture (each is several fits)
+        outcomes = []
+        for capture in captures:
+            try:
+                outcomes.append(fit(capture, kinds="auto", options=options, per_image=per_image))
+            except ValueError as error:
+                outcomes.append(error)
+        return outcomes
     outcomes: list = [None] * len(captures)
     problems, settings, owners = [], [], []
     for position, capture in enumerate(captures):
@@ -408,16 +417,82 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), pe
     return outcomes
 
 
+#: Light kinds `choose_rig` tries by default. (An area light is told from a point light only close to the
+#: object: ask for it by name.)
+AUTO_KINDS = ("directional", "point")
+#: The most lights `choose_rig` adds by default.
+AUTO_MAX_LIGHTS = 4
+_KIND_ORDER = {"directional": 0, "point": 1, "area": 2}
+
+
+def choose_rig(capture, *, options: FitOptions = FitOptions(), kinds: tuple[str, ...] = AUTO_KINDS,
+               max_lights: int = AUTO_MAX_LIGHTS) -> FitResult:
+    """Choose how many lights, and of which kinds, the data support, and fit that rig (``kinds="auto"``).
+
+    Forward selection by likelihood ratio: each round fits the current rig plus one light of every kind in
+    ``kinds`` (whole fits, no guess) and keeps the best; that light is kept when it lowers the chi-square by
+    more than the 99.9% point of a chi-square with as many degrees of freedom as the light adds (2 for a
+    direction or 3 for a position, and 3 intensities), counted in noise units with a noise model and in
+    units of the larger rig's reduced chi-square without one (an F-like test). The first light is always
+    kept. Selection stops at the first light that is not detected or at ``max_lights``; the result's
+    ``rig_evidence`` says, in words, what each added light gained and why the next was not added.
+
+    Cost: up to ``max_lights * len(kinds)`` whole fits (each new rig structure compiles once).
+    """
+    if max_lights < 1 or not kinds:
+        raise InvalidSceneError("fit: choose_rig needs max_lights >= 1 and at least one light kind")
+    for kind in kinds:
+        if kind not in LIGHT_KINDS:
+            raise InvalidSceneError(f"fit: unknown light kind {kind!r}; expected one of "
+                                    f"{sorted(LIGHT_KINDS)}")
+    evidence: list[str] = []
+    current: tuple[str, ...] = ()
+    best: FitResult | None = None
+    while len(current) < max_lights:
+        trials = []
+        for kind in kinds:
+            trial_kinds = tuple(sorted(current + (kind,), key=_KIND_ORDER.get))
+            trials.append((kind, fit(capture, kinds=trial_kinds, options=options)))
+        kind, trial = min(trials, key=lambda item: item[1].chi2)
+        number = len(current) + 1
+        if best is None:
+            evidence.append(f"light {number} ({kind}): kept (a rig has at least one light); chi-square "
+                            f"{trial.chi2:.6g}")
+        else:
+            scale = 1.0 if trial.noise_known else max(trial.reduced_chi2, 1e-30)
+            gain = (best.chi2 - trial.chi2) / scale
+            dof = 5 if kind == "directional" else 6
+            limit = float(chi2_quantile_999(dof))
+            units = "" if trial.noise_known else " (in units of the reduced chi-square)"
+            if not gain > limit:
+                evidence.append(f"light {number} not detected: the best addition ({kind}) lowers chi-square "
+                                f"by {gain:.3g}{units}, below {limit:.3g}, the 99.9% point for its {dof} "
+                                f"parameters; the rig keeps {len(current)} light(s)")
+                break
+            evidence.append(f"light {number} ({kind}): kept, chi-square {best.chi2:.6g} -> {trial.chi2:.6g} "
+                            f"(gain {gain:.3g}{units} > {limit:.3g})")
+        current, best = tuple(trial.rig.kinds), trial
+    else:
+        evidence.append(f"stopped at the maximum of {max_lights} light(s)")
+    return dataclasses.replace(best, rig_evidence=tuple(evidence))
+
+
 def fit(capture, *, kinds=None, options: FitOptions = FitOptions(), per_image: bool = False):
     """Fit a `lightfit.capture.Capture`: one rig shared by all its images, or with ``per_image=True`` one
     independent fit per image, solved together as a batch (a list of results, in image order).
 
-    ``kinds`` overrides the capture's rig kinds (its initial guesses are then not used).
+    ``kinds`` overrides the capture's rig kinds (its initial guesses are then not used); ``"auto"`` chooses
+    the number and kinds of lights from the data (`choose_rig`; not with ``per_image``).
 
     Raises:
         the exception of a fit that failed (bad input raises `ValueError` subclasses naming the field).
     """
     start = time.perf_counter()
+    if isinstance(kinds, str) and kinds == "auto":
+        if per_image:
+            raise InvalidSceneError("fit: kinds='auto' chooses one rig per capture; it cannot be used with "
+                                    "per_image")
+        return dataclasses.replace(choose_rig(capture, options=options), time_s=time.perf_counter() - start)
     (outcome,) = fit_captures([capture], kinds=kinds, options=options, per_image=per_image)
     if isinstance(outcome, Exception):
         raise outcome

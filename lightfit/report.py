@@ -118,6 +118,9 @@ def fit_report(result: FitResult, *, truth: LightRig | None = None, truth_materi
     if result.flags:
         lines.append("[[Warnings]]")
         lines.extend(f"    {text}" for text in result.flags)
+    if result.rig_evidence:
+        lines.append("[[Rig chosen from the data]]")
+        lines.extend(f"    {text}" for text in result.rig_evidence)
     lines += ["[[Fit Statistics]]",
               f"    status             = {result.status}",
               f"    solver             = {result.solver} ({result.linear_solver}), {result.precision}",
@@ -314,6 +317,7 @@ def result_to_json(result: FitResult, *, extra: dict | None = None) -> dict:
         "status": result.status,
         "success": bool(result.success),
         "flags": list(result.flags),
+        "rig_evidence": list(result.rig_evidence),
         "held": _held(result),
         "lights": [_light_json(result, index, light) for index, light in enumerate(result.rig.lights)],
         "ambient": {"intensity": np.asarray(result.rig.ambient.intensity, np.float64).tolist(),

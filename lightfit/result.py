@@ -69,6 +69,8 @@ class FitResult:
         misfit_ratio: how far the residuals are from noise (`lightfit.engine.misfit_ratio`: the reduced
             chi-square with a noise model, else the residual variance over a noise variance estimated from
             neighbouring pixels); ~1 when the model explains the photos.
+        rig_evidence: when the rig was chosen by the fit (``kinds="auto"``), the evidence for each light
+            added and why the next one was not, in words (`lightfit.fitting.choose_rig`).
     """
 
     rig: LightRig
@@ -98,6 +100,7 @@ class FitResult:
     noise_known: bool
     history: np.ndarray | None = None
     misfit_ratio: float = float("nan")
+    rig_evidence: tuple[str, ...] = ()
 
     @property
     def nvarys(self) -> int:

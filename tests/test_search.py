@@ -104,3 +104,22 @@ def test_randomized_recovery_subset(index):
     row = recovery.run_case(cases[index])
     assert not row["wrong_success"], row
     assert row["global_basin"], row
+
+
+def test_auto_rig_finds_two_lights_and_says_why_not_three(tmp_path):
+    from lightfit.fitting import choose_rig
+
+    capture = lf.read_capture(_two_light_capture(tmp_path))
+    result = choose_rig(capture, kinds=("directional",), max_lights=3)
+    assert result.rig.kinds == ("directional", "directional"), result.rig_evidence
+    assert result.success, result.status
+    assert len(result.rig_evidence) == 3 and "light 3 not detected" in result.rig_evidence[2]
+    assert "kept" in result.rig_evidence[1]
+    assert lf.result_to_json(result)["rig_evidence"] == list(result.rig_evidence)
+    assert "[[Rig chosen from the data]]" in lf.fit_report(result)
+
+
+def test_cli_parses_rig_auto():
+    from lightfit.cli.common import parse_rig
+
+    assert parse_rig("auto") == "auto" and parse_rig("directional:2") == ("directional", "directional")

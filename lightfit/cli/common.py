@@ -27,11 +27,14 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def parse_rig(text: str) -> tuple[str, ...]:
+def parse_rig(text: str) -> tuple[str, ...] | str:
     """``"directional:1,point:2"`` (a count of 1 may be left out: ``"directional,point"``) to the light kinds
-    in order: ``("directional", "point", "point")``. Raises `UsageError` for unknown kinds or bad counts."""
+    in order: ``("directional", "point", "point")``; ``"auto"`` stays ``"auto"`` (the fit chooses the rig).
+    Raises `UsageError` for unknown kinds or bad counts."""
     from lightfit.scene import LIGHT_KINDS
 
+    if text.strip().lower() == "auto":
+        return "auto"
     kinds: list[str] = []
     items = [item.strip() for item in text.split(",")]
     if not text.strip() or any(not item for item in items):

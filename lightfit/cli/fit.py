@@ -69,7 +69,7 @@ class FitSettings:
     """What `fit` does with each capture (from the command line)."""
 
     out: Path
-    rig: tuple[str, ...] | None = None
+    rig: tuple[str, ...] | str | None = None  # "auto": the fit chooses the rig
     per_image: bool = False
     batch: bool = False
     plots: bool = True
@@ -154,7 +154,8 @@ def result_extra(capture, path: Path, name: str, view, settings: FitSettings, ti
         "capture": {"path": os.path.abspath(path), "name": name, "format_version": FORMAT_VERSION,
                     "view": None if view is None else view.name,
                     "views": [v.name for v in capture.views] if view is None else [view.name],
-                    "rig_kinds": list(settings.rig or capture.rig_kinds),
+                    "rig_kinds": ("auto" if settings.rig == "auto"
+                                  else list(settings.rig or capture.rig_kinds)),
                     "rig_overridden": settings.rig is not None},
         "options": {"solver": settings.solver, "linear_solver": settings.linear_solver,
                     "max_steps": settings.max_steps, "starts": settings.starts, "robust": settings.robust,
@@ -357,6 +358,8 @@ def run(args, console: Console) -> int:
     if settings.batch and settings.per_image:
         raise UsageError("--batch and --per-image cannot be combined (--per-image already solves a capture's "
                          "images as one batch)")
+    if settings.rig == "auto" and settings.per_image:
+        raise UsageError("--rig auto chooses one rig per capture; it cannot be combined with --per-image")
     prepare_out(args.out)
     outcomes = fit_batch(args.dirs, settings, console)
     print_summary(outcomes, console)
@@ -379,7 +382,8 @@ def add_parser(commands) -> None:
                      help=f"output folder (default ./{DEFAULT_OUT})")
     fit.add_argument("--rig", default=None, metavar="KIND:N,...",
                      help="fit these lights instead of the capture's rig, e.g. directional:1,point:1 "
-                          "(kinds: directional, point, area)")
+                          "(kinds: directional, point, area), or 'auto': choose the number and kinds of "
+                          "lights (directional, point; up to 4) by likelihood-ratio tests")
     mode = fit.add_mutually_exclusive_group()
     mode.add_argument("--shared", dest="per_image", action="store_false", default=False,
                       help="one rig shared by all images of a capture (default)")
