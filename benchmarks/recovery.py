@@ -226,14 +226,31 @@ def _worker(args):
         return dict(index=case.index, scene=case.scene, error=f"{type(error).__name__}: {error}")
 
 
+def rejudged_success(row: dict, accept_chi2: float | None = None) -> bool:
+    """Whether the row's fit is a success under the verdict of ``FitOptions(accept_chi2=...)`` (default: the
+    99.9% chi-square quantile), from its recorded status and reduced chi-square: the same fit, judged again
+    (for rows recorded under another acceptance limit)."""
+    import lightfit as lf
+
+    converged = row["status"] == "converged" or row["status"].startswith("inadequate: reduced chi-square")
+    nvarys = sum(5 if kind == "directional" else 6 for kind in row["kinds"].split("+")) + 3 + row["specular"]
+    limit = float(lf.FitOptions(accept_chi2=accept_chi2).reduced_chi2_limit(3 * row["pixels"] - nvarys))
+    return bool(converged and row["reduced_chi2"] <= limit)
+
+
 def summarize(rows: list[dict]) -> dict:
     done = [row for row in rows if "error" not in row]
     count = max(len(done), 1)
     sigma = np.asarray([row["max_sigma"] for row in done if row["global_basin"]])
+    rejudged = [rejudged_success(row) for row in done]
     return dict(scenes=len(rows), errors=len(rows) - len(done),
                 global_fraction=sum(row["global_basin"] for row in done) / count,
                 success_fraction=sum(row["success"] for row in done) / count,
                 wrong_successes=sum(row["wrong_success"] for row in done),
+                wrong_successes_at_default_limit=sum(ok and not row["global_basin"]
+                                                     for ok, row in zip(rejudged, done, strict=True)),
+                global_rejected_at_default_limit=sum(row["global_basin"] and not ok
+                                                     for ok, row in zip(rejudged, done, strict=True)),
                 median_max_sigma=float(np.median(sigma)) if sigma.size else math.nan,
                 p95_max_sigma=float(np.percentile(sigma, 95)) if sigma.size else math.nan,
                 median_fit_s=float(np.median([row["fit_s"] for row in done])) if done else math.nan)
@@ -254,6 +271,8 @@ def main(argv=None) -> int:
                         help="also append each row as one JSON line to this file as it finishes")
     parser.add_argument("--report-from", type=Path, nargs="+", default=None, metavar="ROWS",
                         help="fit nothing: write the report from these JSON-lines files (merged shards)")
+    parser.add_argument("--machine-note", default=None,
+                        help="with --report-from: where the rows were measured")
     args = parser.parse_args(argv)
     if args.report_from:
         rows = [json.loads(line) for path in args.report_from for line in path.read_text().splitlines()
@@ -296,8 +315,11 @@ def _report(rows: list[dict], args, extra: dict, workers) -> int:
 
     summary = dict(summarize(rows), **extra)
     print(summary)
-    machine = machine_info(quick=False)
-    machine["workers"] = workers
+    if args.machine_note:  # rows measured elsewhere (merged shards): say where, not where this runs
+        machine = {"measured_on": args.machine_note}
+    else:
+        machine = machine_info(quick=False)
+        machine["workers"] = workers
     write_csv(args.out.with_suffix(".csv"), rows, machine)
     done = [row for row in rows if "error" not in row]
     by_lights = []
@@ -307,6 +329,7 @@ def _report(rows: list[dict], args, extra: dict, workers) -> int:
             s = summarize(mine)
             by_lights.append(dict(lights=n, scenes=len(mine), global_fraction=round(s["global_fraction"], 3),
                                   success=round(s["success_fraction"], 3), wrong=s["wrong_successes"],
+                                  wrong_default_limit=s["wrong_successes_at_default_limit"],
                                   median_sigma=round(s["median_max_sigma"], 2),
                                   median_fit_s=round(s["median_fit_s"], 3)))
     failures = [dict(index=r["index"], scene=r["scene"], kinds=r["kinds"], placements=r["placements"],
@@ -314,7 +337,7 @@ def _report(rows: list[dict], args, extra: dict, workers) -> int:
                      delta_chi2=round(r["delta_chi2"], 1), angle=round(r["max_angle_deg"], 2))
                 for r in done if not r["global_basin"]]
     columns = [(key, key) for key in ("lights", "scenes", "global_fraction", "success", "wrong",
-                                      "median_sigma", "median_fit_s")]
+                                      "wrong_default_limit", "median_sigma", "median_fit_s")]
     sections = [("Summary", "\n".join(f"- {key}: {value:.4g}" if isinstance(value, float) else
                                       f"- {key}: {value}" for key, value in summary.items())),
                 ("By number of lights", markdown_table(by_lights, columns))]
