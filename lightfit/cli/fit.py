@@ -60,8 +60,8 @@ An existing OUT/<capture> is kept (an error for that capture) unless --overwrite
 --json prints one JSON object per line on stdout: per capture (per image with --per-image) the content of
 {RESULT_FILE}, or {{"capture": ..., "status": "error", "error": ...}}; no reports or summary then.
 
-exit status: 0 all converged and adequate; 1 some fit did not converge, is inadequate or failed; 2 bad arguments or input
-(the other captures are still fitted and written)."""
+exit status: 0 all converged and adequate; 1 some fit did not converge, is inadequate or failed;
+2 bad arguments or input (the other captures are still fitted and written)."""
 
 
 @dataclasses.dataclass
