@@ -42,7 +42,7 @@ def test_nonnegative_solve_matches_scipy_nnls():
         assert np.all(x >= 0)
         cost, best = np.sum((a @ x - b) ** 2), np.sum((a @ expected - b) ** 2)
         worst = max(worst, (cost - best) / best)
-    assert worst < 0.02, f"worst relative excess cost over NNLS {worst:.3g}"
+    assert worst < 0.01, f"worst relative excess cost over NNLS {worst:.3g}"
 
 
 def _case(placements, *, scene="sphere", specular=False, shininess=1.0, bits=16, views=1, seed=1):
