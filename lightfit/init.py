@@ -145,10 +145,10 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
 
     Active-set removal (solve on the active columns, drop those that came out negative; ``n`` rounds),
     then `_NNLS_SWEEPS` sweeps of exact coordinate descent, which put back a column removal dropped wrongly
-    (within 1% of SciPy's NNLS cost on random designs, tested). Columns are equilibrated first (a light 100 radii
-    away at unit intensity gives a column ~1e4 times smaller than the ambient one; in float32 the raw
-    normal equations, condition ~1e8, returned garbage), and a zero column (a light that reaches no pixel)
-    keeps scale 1 and is driven to 0 by a small ridge.
+    (within 1% of SciPy's NNLS cost on random designs, tested). Columns are equilibrated first (a
+    light 100 radii away at unit intensity gives a column ~1e4 times smaller than the ambient one; in
+    float32 the raw normal equations, condition ~1e8, returned garbage), and a zero column (a light that
+    reaches no pixel) keeps scale 1 and is driven to 0 by a small ridge.
     """
     n = gram.shape[-1]
     diagonal = jnp.diagonal(gram, axis1=-2, axis2=-1)
