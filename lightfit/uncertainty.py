@@ -211,8 +211,9 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
     chi2 = float(numbers["chi2"])
     reduced = chi2 / nfree
     status, success = status_text(int(numbers["status"]))
-    if success and not bool(numbers["adequate"]):
-        status, success = inadequacy(numbers, options, noise_known, nfree), False
+    if not bool(numbers["adequate"]):  # said also when the solver did not converge either
+        words = inadequacy(numbers, options, noise_known, nfree)
+        status, success = (words if success else f"{status}; {words}"), False
     history = None
     if options.record_history:
         history = np.asarray(numbers["history"], np.float64)[:int(numbers["history_length"])]

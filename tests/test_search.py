@@ -78,7 +78,7 @@ def _two_light_capture(tmp_path):
 def test_a_fit_the_data_contradict_is_not_a_success(tmp_path):
     capture = lf.read_capture(_two_light_capture(tmp_path))
     result = lf.fit(capture, kinds=("directional",))  # one light for two: no basin explains the photo
-    assert result.status.startswith("inadequate: reduced chi-square"), result.status
+    assert "inadequate: reduced chi-square" in result.status, result.status
     assert not result.success
     assert result.reduced_chi2 > lf.FitOptions().accept_chi2
     assert f"{result.reduced_chi2:.3g}" in result.status
