@@ -28,6 +28,7 @@ from lightfit.render import render_gbuffer
 from lightfit.scene import Camera, LightRig, Material, Mesh, Scene
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np, srgb_to_linear_np
 from lightfit.shading import shade
+from lightfit.shadows import with_visibility
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -99,21 +100,30 @@ def stored_mesh(geometry: SceneGeometry) -> Mesh:
         return load_mesh(path, texture=texture)
 
 
-def _effects(scene: Scene, shading: str, specular_model: str) -> Effects:
-    return Effects.of(scene, shading=shading, specular_model=specular_model)
+def _effects(scene: Scene, shading: str, specular_model: str, shadows: bool | None = None) -> Effects:
+    return Effects.of(scene, shading=shading, specular_model=specular_model, shadows=shadows)
+
+
+def _gbuffer(mesh: Mesh, camera: Camera, rig: LightRig, effects: Effects):
+    """The camera's G-buffer, with the rig's visibility when the effects call for cast shadows."""
+    gbuffer = rasterize(mesh, camera)
+    if effects.shadows:
+        gbuffer = with_visibility(gbuffer, mesh, rig, vertices=effects.shading == "vertex")
+    return gbuffer
 
 
 def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
                          exposure: float = 1.0, peak: float | None = None, clip_fraction: float | None = None,
-                         shading: str = "pixel", specular_model: str = "phong") -> LightRig:
+                         shading: str = "pixel", specular_model: str = "phong",
+                         shadows: bool | None = None) -> LightRig:
     """Scale every intensity of ``rig`` so that the brightest covered pixel of all views reaches ``peak`` (of
     full scale, after exposure), or so that a fraction ``clip_fraction`` of the covered pixels is clipped."""
     if (peak is None) == (clip_fraction is None):
         raise ValueError("normalize_brightness: give exactly one of peak and clip_fraction")
-    effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model)
+    effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model, shadows)
     values = []
     for camera in cameras:
-        gbuffer = rasterize(mesh, camera)
+        gbuffer = _gbuffer(mesh, camera, rig, effects)
         radiance = np.asarray(shade(gbuffer, rig, material, effects), np.float64) * exposure
         values.append(radiance.max(axis=2)[np.asarray(gbuffer.mask)])
     values = np.concatenate(values)
@@ -126,15 +136,18 @@ def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, m
 
 
 def render_clean(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
-                 exposure: float = 1.0, shading: str = "pixel", specular_model: str = "phong"
-                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Noiseless exposed linear images ``(H, W, 3)`` float32 (clipped at 1) and coverage masks, per camera."""
+                 exposure: float = 1.0, shading: str = "pixel", specular_model: str = "phong",
+                 shadows: bool | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Noiseless exposed linear images ``(H, W, 3)`` float32 (clipped at 1) and coverage masks, per camera.
+
+    ``shadows``: render cast shadows (default: when the mesh calls for them, `lightfit.effects.shadows_for`).
+    """
     scene = Scene(mesh, material, rig=rig)
-    effects = _effects(scene, shading, specular_model)
+    effects = _effects(scene, shading, specular_model, shadows)
     sensor = Sensor(exposure=exposure, srgb=False)
     images, coverage = [], []
     for camera in cameras:
-        gbuffer = rasterize(mesh, camera)
+        gbuffer = _gbuffer(mesh, camera, rig, effects)
         images.append(np.asarray(render_gbuffer(gbuffer, rig, material, sensor, effects), np.float32))
         coverage.append(np.asarray(gbuffer.mask))
     return images, coverage
@@ -144,7 +157,7 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                noise: NoiseModel, seed: int | np.random.Generator = 0, exposure: float = 1.0,
                peak: float | None = 0.85, clip_fraction: float | None = None, shading: str = "pixel",
                specular_model: str = "phong", mesh: Mesh | None = None,
-               extra: dict | None = None) -> Synthesized:
+               extra: dict | None = None, shadows: bool | None = None) -> Synthesized:
     """Render ``geometry`` lit by ``rig`` from every camera, normalize the brightness, add noise.
 
     Args:
@@ -160,15 +173,16 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
         shading, specular_model: the shading model.
         mesh: the `lightfit.Mesh` to render (default `stored_mesh(geometry)`; pass it to save the round trip).
         extra: notes for ``truth.json``.
+        shadows: render cast shadows; default on for a non-convex mesh or several objects.
     """
     mesh = stored_mesh(geometry) if mesh is None else mesh
     cameras = tuple(cameras)
     if peak is not None or clip_fraction is not None:
         rig = normalize_brightness(mesh, cameras, rig, material, exposure=exposure,
                                    peak=peak, clip_fraction=None if peak is not None else clip_fraction,
-                                   shading=shading, specular_model=specular_model)
+                                   shading=shading, specular_model=specular_model, shadows=shadows)
     clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, shading=shading,
-                                   specular_model=specular_model)
+                                   specular_model=specular_model, shadows=shadows)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     images = [apply_noise(image, noise, rng) for image in clean]
     return Synthesized(geometry=geometry, mesh=mesh, cameras=cameras, rig=rig, material=material,

@@ -19,13 +19,14 @@ import jax.extend.core
 import numpy as np
 
 from lightfit.scene import LIGHT_KINDS, InvalidSceneError, LightRig, Scene
+from lightfit.shadows import needs_shadows
 
 ShadingMode = Literal["pixel", "vertex"]
 SpecularModel = Literal["phong", "blinn"]
 AlbedoSource = Literal["constant", "vertex", "texture"]
 
 #: The named scopes the shader opens, one per term.
-TERM_SCOPES = ("ambient", "directional", "point", "area", "diffuse", "specular", "attenuation")
+TERM_SCOPES = ("ambient", "directional", "point", "area", "diffuse", "specular", "attenuation", "shadow")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,9 @@ class Effects:
             interpolate the color).
         albedo: where the per-point albedo multiplier comes from (``"constant"``, ``"vertex"``,
             ``"texture"``).
+        shadows: trace cast shadows (each light's term times its per-pixel, per-sample visibility, carried
+            by the surface: `lightfit.shadows`). `Effects.of` turns it on for a non-convex mesh or several
+            objects (`lightfit.shadows.needs_shadows`); convex scenes keep a program without it.
     """
 
     light_kinds: tuple[str, ...] = ()
@@ -49,6 +53,7 @@ class Effects:
     specular_model: SpecularModel = "phong"
     shading: ShadingMode = "pixel"
     albedo: AlbedoSource = "constant"
+    shadows: bool = False
 
     def __post_init__(self):
         for kind in self.light_kinds:
@@ -71,18 +76,20 @@ class Effects:
 
     @classmethod
     def of(cls, scene: Scene, *, shading: ShadingMode = "pixel", specular_model: SpecularModel = "phong",
-           specular: bool | None = None) -> Effects:
+           specular: bool | None = None, shadows: bool | None = None) -> Effects:
         """The effects ``scene`` calls for. Reads concrete values, so call it outside ``jit``.
 
         ``specular`` overrides the detection from ``ks`` (a fit that frees ``ks`` needs the term traced).
-        Ambient is traced when ``ka * Ia`` is not identically zero.
+        Ambient is traced when ``ka * Ia`` is not identically zero. ``shadows`` overrides the detection
+        from the mesh (`shadows_for`).
         """
         material = scene.material
         if specular is None:
             specular = bool(np.any(np.asarray(material.ks) > 0))
         ambient = bool(np.any(np.asarray(material.ka) * np.asarray(scene.ambient.intensity) != 0))
         return cls(light_kinds=scene.rig.kinds, ambient=ambient, specular=specular,
-                   specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source)
+                   specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source,
+                   shadows=shadows_for(scene.mesh, shadows))
 
     def check_rig(self, rig: LightRig) -> None:
         """Raise a clear error when a rig does not have the light kinds this `Effects` was made for."""
@@ -90,6 +97,14 @@ class Effects:
         if kinds != self.light_kinds:
             raise InvalidSceneError(f"lights: effects were derived for {self.light_kinds} but got {kinds}; "
                                     "derive them again with Effects.of(scene)")
+
+
+def shadows_for(mesh, shadows: bool | None = None) -> bool:
+    """``shadows`` when given (forced on or off), else whether ``mesh`` can shadow itself (non-convex or
+    several objects: `lightfit.shadows.needs_shadows`, host NumPy). The one place the default is derived."""
+    if shadows is not None:
+        return bool(shadows)
+    return needs_shadows(mesh)[0]
 
 
 def traced_terms(fn, *args, **kwargs) -> set[str]:

@@ -340,8 +340,8 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
     covariance, singular_values, unconstrained = covariance_from_jacobian(jacobian, scale)
     values, factor = natural_units(rig, material, free, problem.length_scale)
     # Each light alone, to switch it off: the image is linear in the lights.
-    images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects)
-              for light in rig.lights]
+    images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects, index)
+              for index, light in enumerate(rig.lights)]
     model = model_values(problem, rig, material)
     plain = jnp.sum(whiten(problem, model, None, 0.0) ** 2)
     chi2_off = jnp.stack([jnp.sum(whiten(problem, model - image, None, 0.0) ** 2) for image in images]) \

@@ -21,13 +21,15 @@ place of a result, so one bad capture never costs the others.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lightfit.effects import Effects
+from lightfit.effects import Effects, shadows_for
 from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters
@@ -46,6 +48,7 @@ from lightfit.scene import (
     PointLight,
 )
 from lightfit.sensor import NoiseModel, Sensor
+from lightfit.shadows import boundary_mask, rig_visibility
 from lightfit.uncertainty import result_from_output
 
 # ------------------------------------------------------------------------------------------ set-up
@@ -76,10 +79,11 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
 def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
             ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False,
             fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
-            specular: bool | None = None
+            specular: bool | None = None, shadows: bool | None = None
             ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
     """The effects to trace, the free parameters and what is held (in words) for a fit of this rig: the one
-    place where both are derived for a fit."""
+    place where both are derived for a fit. ``shadows`` forces cast shadows on/off (default: on for a
+    non-convex mesh or several objects, `lightfit.effects.shadows_for`)."""
     if kinds is None:
         if initial_rig is None:
             raise InvalidSceneError("fit: give the light kinds to fit (kinds=...) or an initial_rig")
@@ -91,7 +95,8 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
         specular = bool(np.any(np.asarray(material.ks) > 0)) or fit_ks
     fixed_ambient = initial_rig is not None and bool(np.any(np.asarray(initial_rig.ambient.intensity) > 0))
     effects = Effects(light_kinds=kinds, ambient=ambient or fixed_ambient, specular=specular,
-                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source)
+                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source,
+                      shadows=shadows_for(mesh, shadows))
     free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
                                  albedo_scale=fit_albedo_scale, effects=effects)
     return effects, free, held
@@ -316,13 +321,100 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
     effects, free, held = prepare(mesh, material, kinds=kinds, initial_rig=initial_rig, ambient=ambient,
                                   fit_shininess=fit_shininess, fit_ks=fit_ks,
                                   fit_albedo_scale=fit_albedo_scale, shading=shading,
-                                  specular_model=specular_model, specular=specular)
+                                  specular_model=specular_model, specular=specular, shadows=options.shadows)
     sensor = Sensor() if sensor is None else sensor
     problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
                                pixel_fraction=options.pixel_fraction, seed=options.seed)
-    result = fit_problem(problem, free, options=options, initial_rig=initial_rig, noise=noise,
-                         templates=templates, held=held)
+    fitter = functools.partial(fit_shadowed, mesh) if effects.shadows else fit_problem
+    result = fitter(problem, free, options=options, initial_rig=initial_rig, noise=noise,
+                    templates=templates, held=held)
     return dataclasses.replace(result, time_s=time.perf_counter() - start)
+
+
+# ------------------------------------------------------------------------------------------ shadows
+
+
+def with_shadow_state(problem: Problem, visibility: tuple, keep: np.ndarray) -> Problem:
+    """``problem`` with per-light visibility ``(P, S_k)`` on its pixels and only the rows ``keep`` counted
+    (the others get ``valid`` False and weight 0: padding, and shadow-boundary pixels)."""
+    keep = np.asarray(keep, bool)
+    dtype = problem.observed.dtype
+    weights = jnp.where(jnp.asarray(keep)[:, None], problem.weights, 0.0)
+    return eqx.tree_at(lambda p: (p.gbuffer.surface.visibility, p.valid, p.weights), problem,
+                       (tuple(jnp.asarray(v, dtype) for v in visibility), jnp.asarray(keep), weights),
+                       is_leaf=lambda x: x is None)
+
+
+def shadow_state(mesh: Mesh, problem: Problem, rig: LightRig, valid: np.ndarray, margin_deg: float
+                 ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Visibility of ``rig``'s lights ``(P, S_k)`` at the problem's real pixels (ones on padding) and the
+    rows to keep: real pixels whose visibility does not flip within ``margin_deg`` (`boundary_mask`)."""
+    surface = problem.gbuffer.surface
+    rows = np.flatnonzero(valid)
+    position = np.asarray(surface.position)[rows]
+    normal = np.asarray(surface.normal)[rows]
+    seen = rig_visibility(mesh, position, normal, rig)
+    boundary = boundary_mask(mesh, position, normal, rig, seen, margin_deg=margin_deg)
+    visibility = []
+    for part in seen:
+        full = np.ones((len(valid), part.shape[1]), part.dtype)
+        full[rows] = part
+        visibility.append(full)
+    keep = np.zeros(len(valid), bool)
+    keep[rows[~boundary]] = True
+    return tuple(visibility), keep
+
+
+def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options: FitOptions = FitOptions(),
+                 initial_rig: LightRig | None = None, noise: NoiseModel | None = None,
+                 templates: tuple | None = None, held: tuple[str, ...] = ()) -> FitResult:
+    """`fit_problem` with cast shadows: visibility is piecewise constant in the lights, so each solve holds
+    it fixed and an outer loop recomputes it at the solved lights.
+
+    Round 0 uses the initial rig's visibility (all lights fully visible without one); round ``k + 1``
+    starts from round ``k``'s lights with the visibility (and boundary exclusion, see
+    `lightfit.shadows.boundary_mask`) at them. **Rule:** stop when the lit set is unchanged, i.e. no kept
+    pixel's visibility of any light sample differs between the visibility a solve used and the one at its
+    solution; at most ``options.shadow_rounds`` solves. The result's ``held`` words say how many rounds
+    ran and how many pixels were excluded; a lit set still changing at the cap is flagged.
+    Every solve is the same compiled program (same shapes: only visibility and weights change).
+    """
+    if not problem.effects.shadows:
+        raise InvalidSceneError("fit_shadowed: the problem's effects have shadows off")
+    valid = np.asarray(problem.valid)
+    template = template_rig(free.kinds, initial_rig=initial_rig, templates=templates)
+    if initial_rig is not None:
+        visibility, keep = shadow_state(mesh, problem, initial_rig, valid, options.shadow_margin_deg)
+    else:
+        samples = [light.samples_per_side ** 2 if light.kind == "area" else 1 for light in template.lights]
+        visibility = tuple(np.ones((len(valid), s)) for s in samples)
+        keep = valid
+    start = initial_rig
+    stable = False
+    solves = 0
+    for _ in range(options.shadow_rounds):
+        solves += 1
+        current = with_shadow_state(problem, visibility, keep)
+        result = fit_problem(current, free, options=options, initial_rig=start, noise=noise,
+                             templates=templates, held=held)
+        if not np.all(np.isfinite(result.values)):
+            break
+        new_visibility, new_keep = shadow_state(mesh, problem, result.rig, valid, options.shadow_margin_deg)
+        changed = np.zeros(len(valid), bool)
+        for old, new in zip(visibility, new_visibility, strict=True):
+            changed |= np.any(old != new, axis=1)
+        stable = not np.any(changed & keep & new_keep)
+        if stable:
+            break
+        visibility, keep, start = new_visibility, new_keep, result.rig
+    excluded = int(np.count_nonzero(valid & ~keep))
+    words = (f"shadows: visibility held fixed per solve, {solves} solve(s); {excluded} shadow-boundary "
+             f"pixels of {int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} "
+             "deg)",)
+    flags = result.flags
+    if not stable:
+        flags = flags + (f"shadows: the lit set still changed after {solves} solve(s) (shadow_rounds)",)
+    return dataclasses.replace(result, held=tuple(result.held) + words, flags=flags)
 
 
 # ------------------------------------------------------------------------------------------ captures
@@ -362,7 +454,8 @@ def capture_observations(capture) -> list[Observation]:
 def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     """The problems and per-member settings of one capture (one shared rig, or one per image)."""
     settings = capture_settings(capture, kinds)
-    effects, free, held = prepare(capture.mesh, capture.material, **settings)
+    shadows = options.shadows if options.shadows is not None else getattr(capture, "shadows", None)
+    effects, free, held = prepare(capture.mesh, capture.material, shadows=shadows, **settings)
     noise = capture_noise(capture)
     observations = capture_observations(capture)
     groups = [[view] for view in observations] if per_image else [observations]
@@ -370,7 +463,7 @@ def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
                               pixel_fraction=options.pixel_fraction, seed=options.seed)[0]
                 for group in groups]
     member = dict(free=free, initial_rig=settings["initial_rig"], templates=capture_templates(capture, kinds),
-                  noise=noise, held=held)
+                  noise=noise, held=held, mesh=capture.mesh if effects.shadows else None)
     return problems, member
 
 
@@ -393,19 +486,44 @@ def fit_captures(captures, *, kinds=None, options: FitOptions = FitOptions(), pe
         problems.extend(members)
         settings.extend([member] * len(members))
         owners.extend([position] * len(members))
-    if problems:
+    shadowed = [i for i, s in enumerate(settings) if s["mesh"] is not None]
+    if shadowed:  # an outer loop per member around the same program (visibility is recomputed between solves)
+        results = [None] * len(problems)
+        for i in shadowed:
+            s = settings[i]
+            try:
+                results[i] = fit_shadowed(s["mesh"], problems[i], s["free"], options=options,
+                                          initial_rig=s["initial_rig"], noise=s["noise"],
+                                          templates=s["templates"], held=s["held"])
+            except Exception as error:  # noqa: BLE001 -- reported in the member's place
+                results[i] = error
+        rest = [i for i in range(len(problems)) if settings[i]["mesh"] is None]
+        if rest:
+            batch, _ = fit_batch([problems[i] for i in rest], [settings[i]["free"] for i in rest],
+                                 options=options, initial_rigs=[settings[i]["initial_rig"] for i in rest],
+                                 templates=[settings[i]["templates"] for i in rest],
+                                 noises=[settings[i]["noise"] for i in rest],
+                                 helds=[settings[i]["held"] for i in rest], devices=devices)
+            for i, result in zip(rest, batch, strict=True):
+                results[i] = result
+        _collect(outcomes, owners, results, per_image)
+    elif problems:
         results, _ = fit_batch(problems, [s["free"] for s in settings], options=options,
                                initial_rigs=[s["initial_rig"] for s in settings],
                                templates=[s["templates"] for s in settings],
                                noises=[s["noise"] for s in settings],
                                helds=[s["held"] for s in settings], devices=devices, progress=progress)
-        for position in sorted(set(owners)):
-            mine = [result for owner, result in zip(owners, results, strict=True) if owner == position]
-            failed = next((result for result in mine if isinstance(result, Exception)), None)
-            outcomes[position] = mine if per_image else mine[0]
-            if failed is not None and not per_image:
-                outcomes[position] = failed
+        _collect(outcomes, owners, results, per_image)
     return outcomes
+
+
+def _collect(outcomes: list, owners: list, results: list, per_image: bool) -> None:
+    for position in sorted(set(owners)):
+        mine = [result for owner, result in zip(owners, results, strict=True) if owner == position]
+        failed = next((result for result in mine if isinstance(result, Exception)), None)
+        outcomes[position] = mine if per_image else mine[0]
+        if failed is not None and not per_image:
+            outcomes[position] = failed
 
 
 def fit(capture, *, kinds=None, options: FitOptions = FitOptions(), per_image: bool = False):

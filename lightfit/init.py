@@ -177,9 +177,9 @@ def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.nda
     """``(P, 3, K + 1)`` exposed model images of each light at unit intensity, and the ambient term (at unit
     ambient intensity; zeros when the effects trace no ambient) last."""
     columns = []
-    for light in rig.lights:
+    for index, light in enumerate(rig.lights):
         unit = eqx.tree_at(lambda li: li.intensity, light, jnp.ones_like(light.intensity))
-        columns.append(shade_light(problem.gbuffer, unit, material, problem.effects))
+        columns.append(shade_light(problem.gbuffer, unit, material, problem.effects, index))
     columns.append(shade_ambient(problem.gbuffer, AmbientLight(jnp.ones(3, problem.observed.dtype)), material,
                                  problem.effects))
     return problem.exposure * jnp.stack(columns, axis=-1)

@@ -57,6 +57,12 @@ class FitOptions:
         pixel_fraction: use a random fraction of the usable pixels.
         seed: for candidates and pixel subsampling.
         record_history: also record the cost after each step of the final solve (for convergence plots).
+        shadows: force cast shadows on (``True``) or off (``False``); ``None`` (default) traces them for a
+            non-convex mesh or several objects (`lightfit.shadows.needs_shadows`).
+        shadow_rounds: with shadows, at most this many solves, each with the visibility held fixed at the
+            previous solve's lights (`lightfit.fitting.fit_shadowed`).
+        shadow_margin_deg: with shadows, pixels whose visibility flips when a light moves by this angle
+            (seen from the object) are excluded from the fit.
     """
 
     solver: SolverName = "lm"
@@ -73,6 +79,9 @@ class FitOptions:
     pixel_fraction: float = 1.0
     seed: int = 0
     record_history: bool = False
+    shadows: bool | None = None
+    shadow_rounds: int = 4
+    shadow_margin_deg: float = 1.0
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -87,6 +96,9 @@ class FitOptions:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
+        if self.shadow_rounds < 1 or not self.shadow_margin_deg >= 0:
+            raise InvalidSceneError("fit: shadow_rounds must be >= 1 and shadow_margin_deg >= 0, got "
+                                    f"{self.shadow_rounds}, {self.shadow_margin_deg}")
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

@@ -342,7 +342,7 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
         def unit_image(t, index=index):
             lights, mat = param.unpack(t)
             unit = eqx.tree_at(lambda li: li.intensity, lights.lights[index], jnp.ones(3, t.dtype))
-            return shade_light(gbuffer, unit, mat, effects)
+            return shade_light(gbuffer, unit, mat, effects, index)
 
         if dependencies:
             tangents = jnp.eye(free.size, dtype=theta.dtype)[np.asarray(dependencies)]

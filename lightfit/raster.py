@@ -56,12 +56,16 @@ class Surface(eqx.Module):
         normal: ``(..., 3)`` unit normals (zero where there is no surface).
         albedo: ``(..., 3)`` albedo multiplier from vertex colors or texture (ones when the mesh has none).
         view_dir: ``(..., 3)`` unit vectors from the point toward the camera center.
+        visibility: ``None``, or per light of the rig a ``(..., S_k)`` array in ``[0, 1]``: how much of each
+            of its ``S_k`` samples (1 for directional and point lights, ``samples_per_side**2`` for area
+            lights) the point sees (cast shadows; `lightfit.shadows`). Read only when ``Effects.shadows``.
     """
 
     position: Float[Array, "... 3"]
     normal: Float[Array, "... 3"]
     albedo: Float[Array, "... 3"]
     view_dir: Float[Array, "... 3"]
+    visibility: tuple[Float[Array, "... S"], ...] | None = None
 
 
 class GBuffer(eqx.Module):

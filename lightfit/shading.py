@@ -9,6 +9,10 @@ where ``albedo`` is the mesh's vertex color or texture multiplier (1 without eit
 ``att`` is 1 for directional lights, ``1 / (c + l d + q d^2)`` for point lights and, for area lights, the
 midpoint-rule weight of each sample (``cell_area * max(cos_emit, 0) / d^2``; see `AreaLight`).
 
+With ``effects.shadows`` each light's term (each area-light sample's weight) is multiplied by its
+visibility ``(..., S)``, carried by the surface (`Surface.visibility`, computed once outside the solve by
+`lightfit.shadows`), in the ``"shadow"`` scope.
+
 Only the terms the `Effects` call for are traced; each sits in a named scope (`lightfit.effects.TERM_SCOPES`).
 All functions are pure, jit-able and differentiable in every light and material parameter, with finite
 gradients everywhere thanks to `lightfit.numerics`.
@@ -43,19 +47,28 @@ def _reflected(normal, view_dir, to_light, kd, material: Material, effects: Effe
     return out
 
 
-def _directional(light: DirectionalLight, surface: Surface, kd, material, effects):
+def _shadowed(radiance, visibility):
+    """``radiance (..., 3)`` times a one-sample light's visibility ``(..., 1)`` (``None``: unshadowed)."""
+    if visibility is None:
+        return radiance
+    with jax.named_scope("shadow"):
+        return radiance * visibility
+
+
+def _directional(light: DirectionalLight, surface: Surface, kd, material, effects, visibility=None):
     to_light = jnp.broadcast_to(safe_normalize(light.direction), surface.position.shape)
-    return light.intensity * _reflected(surface.normal, surface.view_dir, to_light, kd, material, effects)
+    return _shadowed(light.intensity * _reflected(surface.normal, surface.view_dir, to_light, kd, material,
+                                                  effects), visibility)
 
 
-def _point(light: PointLight, surface: Surface, kd, material, effects):
+def _point(light: PointLight, surface: Surface, kd, material, effects, visibility=None):
     offset = light.position - surface.position
     with jax.named_scope("attenuation"):
         distance = safe_norm(offset)
         c, l, q = light.attenuation[0], light.attenuation[1], light.attenuation[2]
         falloff = safe_divide(1.0, c + l * distance + q * distance * distance)
     reflected = _reflected(surface.normal, surface.view_dir, safe_normalize(offset), kd, material, effects)
-    return light.intensity * falloff[..., None] * reflected
+    return _shadowed(light.intensity * falloff[..., None] * reflected, visibility)
 
 
 def area_light_samples(light: AreaLight) -> tuple[Float[Array, "S 3"], Float[Array, ""]]:
@@ -68,7 +81,7 @@ def area_light_samples(light: AreaLight) -> tuple[Float[Array, "S 3"], Float[Arr
     return points, light.size[0] * light.size[1] / (n * n)
 
 
-def _area(light: AreaLight, surface: Surface, kd, material, effects):
+def _area(light: AreaLight, surface: Surface, kd, material, effects, visibility=None):
     points, cell_area = area_light_samples(light)
     emitter_normal = safe_normalize(light.normal)
     offset = points - surface.position[..., None, :]  # (..., S, 3)
@@ -77,6 +90,9 @@ def _area(light: AreaLight, surface: Surface, kd, material, effects):
         squared_distance = dot(offset, offset)
         cos_emit = positive_part(-dot(to_light, emitter_normal))
         weight = cell_area * safe_divide(cos_emit, squared_distance)  # (..., S)
+    if visibility is not None:
+        with jax.named_scope("shadow"):
+            weight = weight * visibility  # per sample: soft shadow edges
 
     def expand(x):
         return x[..., None, :]
@@ -89,11 +105,29 @@ def _area(light: AreaLight, surface: Surface, kd, material, effects):
 _LIGHT_TERMS = {"directional": _directional, "point": _point, "area": _area}
 
 
-def _light_radiance(light, surface: Surface, material: Material, effects: Effects) -> Float[Array, "... 3"]:
-    """Radiance ``(..., 3)`` that one light (with its intensity) reflects toward the camera at ``surface``."""
+def _light_visibility(surface: Surface, index: int | None, light, effects: Effects):
+    """The visibility ``(..., S)`` of light ``index`` when ``effects.shadows``, else ``None``."""
+    if not effects.shadows:
+        return None
+    if surface.visibility is None or index is None:
+        raise ValueError("shade: effects.shadows is on but the surface carries no visibility for this light "
+                         "(compute it with lightfit.shadows.with_visibility, and pass the light's index)")
+    visibility = surface.visibility[index]
+    samples = light.samples_per_side ** 2 if light.kind == "area" else 1
+    if visibility.shape[-1] != samples:
+        raise ValueError(f"shade: visibility of light {index} has {visibility.shape[-1]} samples, "
+                         f"the {light.kind} light has {samples}")
+    return visibility
+
+
+def _light_radiance(light, surface: Surface, material: Material, effects: Effects,
+                    index: int | None = None) -> Float[Array, "... 3"]:
+    """Radiance ``(..., 3)`` that one light (with its intensity) reflects toward the camera at ``surface``;
+    ``index`` is the light's place in the rig (which visibility to read when ``effects.shadows``)."""
     kd = material.kd * surface.albedo
+    visibility = _light_visibility(surface, index, light, effects)
     with jax.named_scope(light.kind):
-        return _LIGHT_TERMS[light.kind](light, surface, kd, material, effects)
+        return _LIGHT_TERMS[light.kind](light, surface, kd, material, effects, visibility)
 
 
 def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Float[Array, "... 3"]:
@@ -108,8 +142,8 @@ def shade_surface(surface: Surface, rig: LightRig, material: Material,
     radiance = jnp.zeros_like(surface.position)
     if effects.ambient:
         radiance = radiance + _ambient_radiance(surface, rig, material)
-    for light in rig.lights:
-        radiance = radiance + _light_radiance(light, surface, material, effects)
+    for index, light in enumerate(rig.lights):
+        radiance = radiance + _light_radiance(light, surface, material, effects, index)
     return radiance
 
 
@@ -123,14 +157,18 @@ def shade(gbuffer: GBuffer, rig: LightRig, material: Material, effects: Effects)
     return _on_gbuffer(gbuffer, lambda surface: shade_surface(surface, rig, material, effects), effects)
 
 
-def shade_light(gbuffer: GBuffer, light, material: Material, effects: Effects) -> Float[Array, "... 3"]:
+def shade_light(gbuffer: GBuffer, light, material: Material, effects: Effects, index: int | None = None
+                ) -> Float[Array, "... 3"]:
     """The radiance ``(..., 3)`` of one light alone (with its own intensity) on a G-buffer, 0 on background.
 
     The shaded image is linear in every intensity: ``shade = ambient term + sum of shade_light`` over the
     rig's lights, which is what the fit's closed-form intensities and analytic Jacobian columns use. The
     ambient term is `shade_ambient`. ``effects.light_kinds`` is not checked here (one light of any kind).
+    ``index``: the light's place in the rig, needed when ``effects.shadows`` (its visibility is read from
+    ``gbuffer``'s surface).
     """
-    return _on_gbuffer(gbuffer, lambda surface: _light_radiance(light, surface, material, effects), effects)
+    return _on_gbuffer(gbuffer, lambda surface: _light_radiance(light, surface, material, effects, index),
+                       effects)
 
 
 def shade_ambient(gbuffer: GBuffer, ambient, material: Material, effects: Effects) -> Float[Array, "... 3"]:
