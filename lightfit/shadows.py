@@ -3,24 +3,29 @@
 **When.** `needs_shadows` decides at the edge (host NumPy, never in ``jit``): a mesh casts shadows on itself
 when it is not convex or holds several objects. The test: vertices merged by position (so split-vertex
 meshes such as the box count as one object), connected components by shared vertices (more than one means
-several objects: on), and for a single closed object the enclosed volume (divergence theorem) against the
-volume of its convex hull (``scipy.spatial.ConvexHull``): non-convex when the hull is more than
-`CONVEXITY_TOLERANCE` (0.1%) larger. An open surface (edges not all shared by two faces) has no volume and
-is taken as non-convex unless it is planar. Convex objects never shadow themselves: the shading's
-``max(N.L, 0)`` already is their visibility, and their programs stay free of any shadow term.
+several objects: on), and for a single closed object (every edge shared by two faces) whether every vertex
+lies on the boundary of its convex hull (``scipy.spatial.ConvexHull``), within `CONVEXITY_TOLERANCE`
+(1e-4) of the mesh's diameter: a closed surface whose vertices are all on its hull is that hull (up to
+faceting), which cannot shadow itself. Zero-area faces are ignored and windings do not matter. An open
+surface (a bowl can shadow its inside) is taken as non-convex unless it is planar. Convex objects never
+shadow themselves: the shading's ``max(N.L, 0)`` already is their visibility, and their programs stay free of
+any shadow term.
 
 **How: ray casting, not shadow maps.** For every shaded point and light sample a ray goes from the point
 (offset by `SHADOW_BIAS` scene radii along its normal, to leave its own surface) toward the light: along
 ``direction`` for a directional light, to the position for a point light, to each of the
 ``samples_per_side**2`` sample points for an area light (so area lights get soft edges from their samples).
-A ray is blocked when it hits any triangle (Moeller-Trumbore, float32/64 as the mesh) strictly between its
-origin and the light. This is exact up to the bias (a shadow map quantizes the occluder depth to its texels
-and needs a slope-dependent bias; here the outline of the sphere-above-plane test is within the mesh's own
-faceting error) and, at the sizes of this project (a few thousand pixels, a few thousand faces), as fast
-on the CPU: the cost is ``O(points x samples x faces)`` pair tests, done in fixed blocks of
-`RAY_BLOCK` rays x `FACE_BLOCK` faces with ``lax.map``/``lax.scan``, so memory stays bounded (~40 bytes x
-the block) whatever the mesh or image. Visibility is not differentiated: it is piecewise constant in the
-lights, computed outside the solve and carried with the pixels (`lightfit.raster.Surface.visibility`).
+A ray is blocked when it hits any triangle strictly between its origin and the light (Moeller-Trumbore
+in float64). This is exact up to the bias: a shadow map quantizes the occluder depth to its texels and needs
+a slope-dependent bias, while here the outline of the sphere-above-plane test is within the mesh's own
+faceting error of the analytic ellipse. It is also cheap: like the rasterizer's binning, the rays and
+triangles are projected along the rays (orthographically for a directional light, centrally from a point
+light or area-light sample) and binned on a grid, and only the triangles whose projected box covers a
+ray's cell are tested (`cast_shadow_rays`), so the cost is about ``rays x depth complexity`` instead of
+``rays x faces``; pair tests run in chunks of `PAIR_CHUNK`, so memory stays bounded whatever the mesh or
+image. It runs on the host, outside ``jit``, like the binning: visibility is not differentiated (it is
+piecewise constant in the lights), is computed outside the solve and is carried with the pixels
+(`lightfit.raster.Surface.visibility`).
 
 **Bias.** `SHADOW_BIAS` = 1e-3 scene radii: well above float32 round-off of positions (~1e-7 radii) so a
 point never shadows itself, and well below the size of any shadowing feature of the test objects (dents of
@@ -43,8 +48,8 @@ from jaxtyping import Array, Float
 from lightfit.numerics import safe_normalize
 from lightfit.scene import AreaLight, DirectionalLight, LightRig, Mesh, PointLight, area_light_axes
 
-#: Relative excess of the convex hull's volume over the mesh's above which a closed mesh is non-convex.
-CONVEXITY_TOLERANCE = 1e-3
+#: A closed mesh with a vertex farther than this (in diameters) inside its convex hull is non-convex.
+CONVEXITY_TOLERANCE = 1e-4
 #: Ray origins are offset this many scene radii along the surface normal.
 SHADOW_BIAS = 1e-3
 #: Ray-triangle pairs tested per chunk (host memory ~100 bytes each: ~25 MiB).
@@ -55,7 +60,11 @@ PAIR_CHUNK = 1 << 18
 
 
 def needs_shadows(mesh: Mesh) -> tuple[bool, str]:
-    """Whether ``mesh`` can shadow itself, and why (plain words). Host NumPy: call it outside ``jit``."""
+    """Whether ``mesh`` can shadow itself, and why (plain words). Host NumPy: call it outside ``jit``.
+
+    Zero-area faces are ignored and windings do not matter (so degenerate or flipped faces of a sphere do not
+    turn shadows on); see the module docstring for the test.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import ConvexHull, QhullError
@@ -65,32 +74,45 @@ def needs_shadows(mesh: Mesh) -> tuple[bool, str]:
     scale = max(float(np.ptp(vertices, axis=0).max()), 1e-30)
     _, inverse = np.unique(np.round(vertices / (1e-7 * scale)).astype(np.int64), axis=0, return_inverse=True)
     merged = inverse.reshape(-1)[faces]  # (F, 3) merged vertex ids
-    n = int(merged.max()) + 1
-    rows = np.concatenate([merged[:, 0], merged[:, 1], merged[:, 2]])
-    cols = np.concatenate([merged[:, 1], merged[:, 2], merged[:, 0]])
-    graph = coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-    components, _ = connected_components(graph, directed=False)
-    used = np.unique(merged)
-    if components - (n - used.size) > 1:
-        return True, f"the mesh holds {components - (n - used.size)} separate objects"
-    edges = np.sort(np.stack([rows, cols], axis=1), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
     points = vertices[faces]
+    area2 = np.linalg.norm(np.cross(points[:, 1] - points[:, 0], points[:, 2] - points[:, 0]), axis=1)
+    longest2 = np.max(np.sum((points - np.roll(points, 1, axis=1)) ** 2, axis=-1), axis=1)
+    real = (area2 > 1e-6 * longest2) & (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) \
+        & (merged[:, 2] != merged[:, 0])  # slivers (height < 1e-6 of the longest edge) have no area
+    merged, points, faces = merged[real], points[real], faces[real]
+    if len(merged) == 0:
+        return False, "the mesh has no face of positive area"
+    used, compact = np.unique(merged, return_inverse=True)
+    compact = compact.reshape(-1, 3)
+    n = len(used)
+    rows = np.concatenate([compact[:, 0], compact[:, 1], compact[:, 2]])
+    cols = np.concatenate([compact[:, 1], compact[:, 2], compact[:, 0]])
+    components, _ = connected_components(coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)),
+                                         directed=False)
+    if components > 1:
+        return True, f"the mesh holds {components} separate objects"
+    _, counts = np.unique(np.sort(np.stack([rows, cols], axis=1), axis=1), axis=0, return_counts=True)
+    corners = vertices[np.unique(faces)]
     if not np.all(counts == 2):
         normals = np.cross(points[:, 1] - points[:, 0], points[:, 2] - points[:, 0])
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         if np.all(np.abs(normals @ normals[0]) > 1 - 1e-9):
             return False, "the mesh is one open planar surface"
-        return True, "the mesh is an open (not closed) surface"
-    volume = abs(float(np.einsum("fi,fi->f", points[:, 0], np.cross(points[:, 1], points[:, 2])).sum()) / 6.0)
+        return True, "the mesh is an open (not closed), curved surface"
     try:
-        hull = ConvexHull(vertices[np.unique(faces)]).volume
+        hull = ConvexHull(corners)
     except QhullError:
         return False, "the mesh is flat (no volume)"
-    excess = (hull - volume) / max(hull, 1e-30)
-    if excess > CONVEXITY_TOLERANCE:
-        return True, f"the mesh is not convex (convex hull {100 * excess:.1f}% larger than its volume)"
-    return False, f"the mesh is convex (convex hull within {100 * abs(excess):.2g}% of its volume)"
+    depth = 0.0
+    inside = np.setdiff1d(np.arange(len(corners)), hull.vertices)  # hull vertices are on it by definition
+    for start in range(0, len(inside), 1024):  # distance inside the hull's boundary, chunked
+        signed = corners[inside[start:start + 1024]] @ hull.equations[:, :3].T + hull.equations[:, 3]
+        depth = max(depth, float(-signed.max(axis=1).min()))
+        if depth > CONVEXITY_TOLERANCE * scale:
+            break
+    if depth > CONVEXITY_TOLERANCE * scale:
+        return True, f"the mesh is not convex (a vertex {depth / scale:.3g} diameters inside its convex hull)"
+    return False, "the mesh is convex (every vertex on its convex hull)"
 
 
 # ------------------------------------------------------------------------------------------- rays
