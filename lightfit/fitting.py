@@ -33,7 +33,7 @@ from lightfit.effects import Effects, shadows_for
 from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters
-from lightfit.problem import Observation, Problem, build_problem
+from lightfit.problem import Observation, Problem, build_problem, model_values, whiten
 from lightfit.result import FitResult
 from lightfit.scene import (
     DEFAULT_AREA_SAMPLES,
@@ -48,6 +48,7 @@ from lightfit.scene import (
     PointLight,
 )
 from lightfit.sensor import NoiseModel, Sensor
+from lightfit.shading import shade_light
 from lightfit.shadows import boundary_mask, rig_visibility
 from lightfit.uncertainty import result_from_output
 
@@ -365,6 +366,30 @@ def shadow_state(mesh: Mesh, problem: Problem, rig: LightRig, valid: np.ndarray,
     return tuple(visibility), keep
 
 
+#: A pixel whose chi-square (3 channels) at a solution exceeds this, and which flipping one light's visibility
+#: would explain better, is excluded from the next solve (`disputed_pixels`); ~1e-5 false alarms per pixel.
+DISPUTE_CHI2 = 25.0
+
+
+def disputed_pixels(problem: Problem, rig: LightRig, material: Material) -> np.ndarray:
+    """``(P,)`` bool: pixels the photo says are misclassified: their chi-square at ``rig`` exceeds
+    `DISPUTE_CHI2` and is lower with one (directional or point) light's visibility flipped. Such pixels sit
+    in the band between the true and the current shadow edge, where a solve holding visibility fixed has no
+    gradient to move the edge; left in, they pull the light toward a wrong, self-consistent lit set."""
+    model = model_values(problem, rig, material)
+    chi2 = np.sum(np.asarray(whiten(problem, model, None, 0.0)) ** 2, axis=1)
+    plain = dataclasses.replace(problem.effects, shadows=False)
+    better = np.zeros(chi2.shape, bool)
+    for index, light in enumerate(rig.lights):
+        if light.kind == "area":
+            continue  # soft shadows: no single flip to test
+        unshadowed = problem.exposure * shade_light(problem.gbuffer, light, material, plain)
+        seen = problem.gbuffer.surface.visibility[index]  # (P, 1)
+        flipped = model + (1.0 - 2.0 * seen) * unshadowed
+        better |= np.sum(np.asarray(whiten(problem, flipped, None, 0.0)) ** 2, axis=1) < chi2
+    return (chi2 > DISPUTE_CHI2) & better & np.asarray(problem.valid)
+
+
 def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options: FitOptions = FitOptions(),
                  initial_rig: LightRig | None = None, noise: NoiseModel | None = None,
                  templates: tuple | None = None, held: tuple[str, ...] = ()) -> FitResult:
@@ -373,9 +398,9 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
 
     Round 0 uses the initial rig's visibility (all lights fully visible without one); round ``k + 1``
     starts from round ``k``'s lights with the visibility (and boundary exclusion, see
-    `lightfit.shadows.boundary_mask`) at them. **Rule:** stop when the lit set is unchanged, i.e. no kept
-    pixel's visibility of any light sample differs between the visibility a solve used and the one at its
-    solution; at most ``options.shadow_rounds`` solves. The result's ``held`` words say how many rounds
+    `lightfit.shadows.boundary_mask`) at them, less the pixels the photo contradicts (`disputed_pixels`).
+    **Rule:** stop when the lit set is unchanged, i.e. no pixel a solve used has, at its solution, another
+    visibility of any light sample, or is disputed; at most ``options.shadow_rounds`` solves. The result's ``held`` words say how many rounds
     ran and how many pixels were excluded; a lit set still changing at the cap is flagged.
     Every solve is the same compiled program (same shapes: only visibility and weights change).
     """
@@ -400,17 +425,19 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
         if not np.all(np.isfinite(result.values)):
             break
         new_visibility, new_keep = shadow_state(mesh, problem, result.rig, valid, options.shadow_margin_deg)
+        disputed = disputed_pixels(with_shadow_state(problem, new_visibility, new_keep), result.rig,
+                                   result.material) & new_keep
         changed = np.zeros(len(valid), bool)
         for old, new in zip(visibility, new_visibility, strict=True):
             changed |= np.any(old != new, axis=1)
-        stable = not np.any(changed & keep & new_keep)
+        stable = not np.any(keep & (changed | disputed))
         if stable:
             break
-        visibility, keep, start = new_visibility, new_keep, result.rig
+        visibility, keep, start = new_visibility, new_keep & ~disputed, result.rig
     excluded = int(np.count_nonzero(valid & ~keep))
-    words = (f"shadows: visibility held fixed per solve, {solves} solve(s); {excluded} shadow-boundary "
-             f"pixels of {int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} "
-             "deg)",)
+    words = (f"shadows: visibility held fixed per solve, {solves} solve(s); {excluded} pixels of "
+             f"{int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} deg, or the "
+             "photo contradicts it)",)
     flags = result.flags
     if not stable:
         flags = flags + (f"shadows: the lit set still changed after {solves} solve(s) (shadow_rounds)",)

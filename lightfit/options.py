@@ -80,7 +80,7 @@ class FitOptions:
     seed: int = 0
     record_history: bool = False
     shadows: bool | None = None
-    shadow_rounds: int = 4
+    shadow_rounds: int = 6
     shadow_margin_deg: float = 1.0
 
     def __post_init__(self):
