@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--shading", choices=("pixel", "vertex"), default="pixel")
     make.add_argument("--specular-model", choices=("phong", "blinn"), default="phong")
     make.add_argument("--masks", action="store_true", help="also write coverage masks")
+    make.add_argument("--no-shadows", dest="shadows", action="store_false", default=None,
+                      help="render without cast shadows (default: with them for a non-convex scene or "
+                           "several objects)")
     make.add_argument("--transforms", action="store_true", help="cameras in a NeRF-style transforms.json")
     make.add_argument("--photometric-stereo", type=_positive_int, default=None, metavar="N",
                       help="N folders OUT/light_00.. with one fixed camera and one directional light each")
@@ -143,7 +146,7 @@ def _make_spec(args):
         size=args.size, noise=args.noise, bit_depth=bit_depth, srgb=not args.linear, exposure=args.exposure,
         peak=None if args.clip_fraction is not None else args.peak, clip_fraction=args.clip_fraction,
         shading=args.shading, specular_model=args.specular_model, seed=args.seed, masks=args.masks,
-        cameras_format="transforms" if args.transforms else "scene")
+        cameras_format="transforms" if args.transforms else "scene", shadows=args.shadows)
 
 
 def _describe(folder: Path) -> str:

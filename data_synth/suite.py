@@ -10,7 +10,8 @@ A `CaptureSpec` says everything about a capture (scene, cameras, lights, materia
   Blinn-Phong.
 * ``hard``: a grazing light (87 degrees from the view), a back light (140 degrees), no highlight (``ks = 0``,
   shininess not identifiable), about 30% of the pixels clipped, a very dark image (1% peak), 32 px, two lights
-  1 degree apart.
+  1 degree apart, and shadowed cases: a light grazing the blob, a point light close to the torus' hole, one
+  object shadowing the other.
 
 Seeds: ``SeedSequence(spec.seed)`` spawns independent streams for the light rig, the material and the noise,
 so changing the noise level does not move the lights.
@@ -92,6 +93,8 @@ class CaptureSpec:
         cameras_format: ``"scene"`` or ``"transforms"`` (NeRF-style transforms.json).
         description: one line for listings.
         expect: notes for tests and benchmarks (written to truth.json), e.g. ``"shininess unidentifiable"``.
+        shadows: render cast shadows (``None``: when the scene calls for them, i.e. non-convex or several
+            objects).
     """
 
     name: str
@@ -118,6 +121,7 @@ class CaptureSpec:
     masks: bool = False
     cameras_format: str = "scene"
     description: str = ""
+    shadows: bool | None = None
     expect: str = ""
 
     def __post_init__(self):
@@ -176,7 +180,7 @@ def build(spec: CaptureSpec) -> Synthesized:
     return synthesize(geometry, cameras, rig, material, noise=noise, seed=noise_rng, exposure=spec.exposure,
                       peak=peak, clip_fraction=spec.clip_fraction,
                       shading=spec.shading, specular_model=spec.specular_model, mesh=stored_mesh(geometry),
-                      extra=extra)
+                      extra=extra, shadows=spec.shadows)
 
 
 def write_spec(spec: CaptureSpec, out: str | Path, *, overwrite: bool = False) -> Path:
@@ -251,6 +255,15 @@ def suite() -> list[CaptureSpec]:
                     ambient=0.05, **sphere_phong, noise=0.005, seed=307,
                     expect="two directional lights 1 degree apart: nearly degenerate",
                     description="two directional lights 1 degree apart"),
+        CaptureSpec("hard_shadow_grazing", "blob", "hard", lights=(_d(75, 60),), ambient=0.05, ks=0.0,
+                    shininess=8.0, noise=0.005, seed=308, size=96,
+                    description="a light grazing the blob's bumps (75 deg): long cast shadows"),
+        CaptureSpec("hard_shadow_close_point", "torus", "hard", lights=(_p(20, 0, 1.0, distance=1.6),),
+                    ambient=0.05, ks=0.0, shininess=8.0, noise=0.005, seed=309, size=96,
+                    description="a point light 1.6 radii from the torus' center, over its hole"),
+        CaptureSpec("hard_shadow_two_objects", "two_objects", "hard", lights=(_d(60, 75),), ambient=0.05,
+                    ks=0.0, shininess=8.0, noise=0.005, seed=310, size=96,
+                    description="the sphere's shadow falls on the box"),
     ]
 
 

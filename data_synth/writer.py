@@ -25,7 +25,7 @@ from lightfit.capture import LightSpec, Truth, load_mesh, write_capture
 from lightfit.effects import Effects
 from lightfit.raster import rasterize
 from lightfit.render import render_gbuffer
-from lightfit.scene import Camera, LightRig, Material, Mesh, Scene
+from lightfit.scene import AreaLight, Camera, LightRig, Material, Mesh, Scene, with_area_samples
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np, srgb_to_linear_np
 from lightfit.shading import shade
 from lightfit.shadows import with_visibility
@@ -98,6 +98,10 @@ def stored_mesh(geometry: SceneGeometry) -> Mesh:
         data = trimesh.exchange.ply.export_ply(geometry.mesh, encoding="binary", vertex_normal=True)
         path.write_bytes(data)
         return load_mesh(path, texture=texture)
+
+
+#: Relative irradiance error of the area-light grid the photos are rendered with (`area_samples_for`).
+TRUTH_AREA_TOLERANCE = 1e-3
 
 
 def _effects(scene: Scene, shading: str, specular_model: str, shadows: bool | None = None) -> Effects:
@@ -177,12 +181,22 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
     """
     mesh = stored_mesh(geometry) if mesh is None else mesh
     cameras = tuple(cameras)
+    # Area lights: the photos are rendered with a grid fine enough for TRUTH_AREA_TOLERANCE, the capture
+    # states the grid for the default tolerance (the fit's model): fits are tested against a better truth
+    # than their own approximation.
+    vertices = np.asarray(mesh.vertices)
+    model_samples = [light.samples_per_side if light.kind == "area" else None
+                     for light in with_area_samples(rig, vertices).lights]
+    rig = with_area_samples(rig, vertices, tolerance=TRUTH_AREA_TOLERANCE)
     if peak is not None or clip_fraction is not None:
         rig = normalize_brightness(mesh, cameras, rig, material, exposure=exposure,
                                    peak=peak, clip_fraction=None if peak is not None else clip_fraction,
                                    shading=shading, specular_model=specular_model, shadows=shadows)
     clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, shading=shading,
                                    specular_model=specular_model, shadows=shadows)
+    rig = LightRig([light if n is None else AreaLight(light.center, light.normal, light.size, light.intensity,
+                                                      samples_per_side=n)
+                    for light, n in zip(rig.lights, model_samples, strict=True)], rig.ambient)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     images = [apply_noise(image, noise, rng) for image in clean]
     return Synthesized(geometry=geometry, mesh=mesh, cameras=cameras, rig=rig, material=material,

@@ -337,13 +337,21 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
 
 def with_shadow_state(problem: Problem, visibility: tuple, keep: np.ndarray) -> Problem:
     """``problem`` with per-light visibility ``(P, S_k)`` on its pixels and only the rows ``keep`` counted
-    (the others get ``valid`` False and weight 0: padding, and shadow-boundary pixels)."""
+    (the others get ``valid`` False and weight 0: padding, and shadow-boundary pixels). ``visibility`` may
+    be ``(pixel visibility, vertex visibility)`` for per-vertex shading (`shadow_state`)."""
     keep = np.asarray(keep, bool)
     dtype = problem.observed.dtype
+    vertex = None
+    if len(visibility) == 2 and isinstance(visibility[0], tuple):
+        visibility, vertex = visibility
     weights = jnp.where(jnp.asarray(keep)[:, None], problem.weights, 0.0)
-    return eqx.tree_at(lambda p: (p.gbuffer.surface.visibility, p.valid, p.weights), problem,
-                       (tuple(jnp.asarray(v, dtype) for v in visibility), jnp.asarray(keep), weights),
-                       is_leaf=lambda x: x is None)
+    problem = eqx.tree_at(lambda p: (p.gbuffer.surface.visibility, p.valid, p.weights), problem,
+                          (tuple(jnp.asarray(v, dtype) for v in visibility), jnp.asarray(keep), weights),
+                          is_leaf=lambda x: x is None)
+    if vertex is not None:
+        problem = eqx.tree_at(lambda p: p.gbuffer.vertex_surface.visibility, problem,
+                              tuple(jnp.asarray(v, dtype) for v in vertex), is_leaf=lambda x: x is None)
+    return problem
 
 
 def shadow_state(mesh: Mesh, problem: Problem, rig: LightRig, valid: np.ndarray, margin_deg: float
@@ -363,6 +371,10 @@ def shadow_state(mesh: Mesh, problem: Problem, rig: LightRig, valid: np.ndarray,
         visibility.append(full)
     keep = np.zeros(len(valid), bool)
     keep[rows[~boundary]] = True
+    if problem.effects.shading == "vertex":  # Gouraud: the vertices' visibility is what is shaded
+        vertex = problem.gbuffer.vertex_surface
+        return (tuple(visibility), rig_visibility(mesh, np.asarray(vertex.position),
+                                                  np.asarray(vertex.normal), rig)), keep
     return tuple(visibility), keep
 
 
@@ -390,6 +402,10 @@ def disputed_pixels(problem: Problem, rig: LightRig, material: Material) -> np.n
     return (chi2 > DISPUTE_CHI2) & better & np.asarray(problem.valid)
 
 
+def _pixel_part(visibility: tuple) -> tuple:
+    return visibility[0] if len(visibility) == 2 and isinstance(visibility[0], tuple) else visibility
+
+
 def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options: FitOptions = FitOptions(),
                  initial_rig: LightRig | None = None, noise: NoiseModel | None = None,
                  templates: tuple | None = None, held: tuple[str, ...] = ()) -> FitResult:
@@ -400,9 +416,10 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
     starts from round ``k``'s lights with the visibility (and boundary exclusion, see
     `lightfit.shadows.boundary_mask`) at them, less the pixels the photo contradicts (`disputed_pixels`).
     **Rule:** stop when the lit set is unchanged, i.e. no pixel a solve used has, at its solution, another
-    visibility of any light sample, or is disputed; at most ``options.shadow_rounds`` solves. The result's ``held`` words say how many rounds
-    ran and how many pixels were excluded; a lit set still changing at the cap is flagged.
-    Every solve is the same compiled program (same shapes: only visibility and weights change).
+    visibility of any light sample, or is disputed; at most ``options.shadow_rounds`` solves. The result's
+    ``held`` words say how many solves ran and how many pixels were excluded; a lit set still changing at the
+    cap is flagged. Every solve is the same compiled program (same shapes: only visibility and weights
+    change).
     """
     if not problem.effects.shadows:
         raise InvalidSceneError("fit_shadowed: the problem's effects have shadows off")
@@ -413,6 +430,9 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
     else:
         samples = [light.samples_per_side ** 2 if light.kind == "area" else 1 for light in template.lights]
         visibility = tuple(np.ones((len(valid), s)) for s in samples)
+        if problem.effects.shading == "vertex":
+            count = problem.gbuffer.vertex_surface.position.shape[0]
+            visibility = (visibility, tuple(np.ones((count, s)) for s in samples))
         keep = valid
     start = initial_rig
     stable = False
@@ -428,7 +448,7 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
         disputed = disputed_pixels(with_shadow_state(problem, new_visibility, new_keep), result.rig,
                                    result.material) & new_keep
         changed = np.zeros(len(valid), bool)
-        for old, new in zip(visibility, new_visibility, strict=True):
+        for old, new in zip(_pixel_part(visibility), _pixel_part(new_visibility), strict=True):
             changed |= np.any(old != new, axis=1)
         stable = not np.any(keep & (changed | disputed))
         if stable:
@@ -436,8 +456,8 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
         visibility, keep, start = new_visibility, new_keep & ~disputed, result.rig
     excluded = int(np.count_nonzero(valid & ~keep))
     words = (f"shadows: visibility held fixed per solve, {solves} solve(s); {excluded} pixels of "
-             f"{int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} deg, or the "
-             "photo contradicts it)",)
+             f"{int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} deg, or "
+             "the photo contradicts it)",)
     flags = result.flags
     if not stable:
         flags = flags + (f"shadows: the lit set still changed after {solves} solve(s) (shadow_rounds)",)

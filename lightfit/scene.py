@@ -388,6 +388,56 @@ class AreaLight(eqx.Module):
             )
 
 
+# The midpoint rule's accuracy (see `area_samples_for`).
+AREA_ERROR_CONSTANT = 0.75
+DEFAULT_AREA_TOLERANCE = 0.005
+MAX_AREA_SAMPLES = 32
+
+
+def area_samples_for(light: AreaLight, points: ArrayLike, *, tolerance: float = DEFAULT_AREA_TOLERANCE,
+                     max_per_side: int = MAX_AREA_SAMPLES) -> int:
+    """The ``samples_per_side`` that keeps the midpoint rule's irradiance error below ``tolerance``
+    (relative) at every one of ``points`` ``(N, 3)`` (world space: the mesh's vertices), host NumPy.
+
+    The rule: ``n = ceil(s / d * sqrt(C / tolerance))`` with ``s`` the rectangle's longer side, ``d`` the
+    smallest distance from ``points`` to the rectangle, ``C`` = `AREA_ERROR_CONSTANT` = 0.75. The midpoint
+    rule on an ``n x n`` grid has a relative error at most ``C (s / (n d))^2`` for a receiver that sees the
+    whole rectangle above its horizon: measured against the analytic (Lambert polygon) irradiance on 4000
+    random configurations, the largest ``error / (s / (n d))^2`` was 0.72 (``tests/test_area_lights.py``
+    checks the bound against an independent reference). For 0.5% that is ``n ~ 12.2 s / d``: 4 for the
+    data_synth lights (side 0.8, 3 radii from the surface), 23 for a light 0.56 radii away. Receivers whose
+    tangent plane cuts the rectangle (it straddles their horizon) are outside the bound: there the
+    per-sample ``max(N.L, 0)`` clips coarsely while the irradiance itself is small. Capped at
+    ``max_per_side`` (``samples**2`` samples are traced per point).
+    """
+    if not tolerance > 0:
+        raise InvalidSceneError(f"area_samples_for: tolerance must be > 0, got {tolerance}")
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    center = np.asarray(light.center, np.float64)
+    u, v = (np.asarray(a, np.float64) for a in area_light_axes(light.normal))
+    size = np.asarray(light.size, np.float64)
+    q = points - center
+    x = np.clip(q @ u, -size[0] / 2, size[0] / 2)
+    y = np.clip(q @ v, -size[1] / 2, size[1] / 2)
+    distance = float(np.min(np.linalg.norm(q - x[:, None] * u - y[:, None] * v, axis=1)))
+    if distance <= 0:
+        return int(max_per_side)
+    n = int(np.ceil(float(size.max()) / distance * np.sqrt(AREA_ERROR_CONSTANT / tolerance)))
+    return int(min(max(n, 1), max_per_side))
+
+
+def with_area_samples(rig: LightRig, points: ArrayLike, *, tolerance: float = DEFAULT_AREA_TOLERANCE,
+                      max_per_side: int = MAX_AREA_SAMPLES) -> LightRig:
+    """``rig`` with every area light's ``samples_per_side`` from `area_samples_for` (other lights kept)."""
+    lights = []
+    for light in rig.lights:
+        if isinstance(light, AreaLight):
+            n = area_samples_for(light, points, tolerance=tolerance, max_per_side=max_per_side)
+            light = AreaLight(light.center, light.normal, light.size, light.intensity, samples_per_side=n)
+        lights.append(light)
+    return LightRig(lights, rig.ambient)
+
+
 Light = Union[DirectionalLight, PointLight, AreaLight]
 LIGHT_KINDS: dict[str, type] = {"directional": DirectionalLight, "point": PointLight, "area": AreaLight}
 
