@@ -49,6 +49,8 @@ class Synthesized:
         seed: the seed the noise was drawn with (``None`` if a generator was passed).
         shading, specular_model: the shading model rendered.
         extra: JSON-compatible notes written to ``truth.json`` (spec name, tier, clipped fraction, ...).
+        shadows: cast shadows as forced when rendering (``None``: derived from the mesh); the capture
+            states a forced value so that the fit matches.
     """
 
     geometry: SceneGeometry
@@ -65,6 +67,7 @@ class Synthesized:
     shading: str = "pixel"
     specular_model: str = "phong"
     extra: dict = dataclasses.field(default_factory=dict)
+    shadows: bool | None = None
 
     @property
     def clipped_fraction(self) -> float:
@@ -203,7 +206,7 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                        sensor=Sensor(exposure=exposure, srgb=noise.srgb), noise=noise, clean=tuple(clean),
                        images=tuple(images), coverage=tuple(coverage),
                        seed=None if isinstance(seed, np.random.Generator) else int(seed), shading=shading,
-                       specular_model=specular_model, extra=dict(extra or {}))
+                       specular_model=specular_model, extra=dict(extra or {}), shadows=shadows)
 
 
 def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None = None, masks: bool = False,
@@ -223,4 +226,4 @@ def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None =
         texture=None if synth.geometry.texture is None else stored_texture(synth.geometry.texture),
         fit_shininess=fit_shininess, fit_ks=fit_ks, shading=synth.shading,
         specular_model=synth.specular_model, cameras_format=cameras_format, name=name or synth.geometry.name,
-        truth=synth.truth(), overwrite=overwrite)
+        truth=synth.truth(), overwrite=overwrite, shadows=synth.shadows)

@@ -501,7 +501,7 @@ def capture_observations(capture) -> list[Observation]:
 def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     """The problems and per-member settings of one capture (one shared rig, or one per image)."""
     settings = capture_settings(capture, kinds)
-    shadows = options.shadows if options.shadows is not None else getattr(capture, "shadows", None)
+    shadows = options.shadows if options.shadows is not None else capture.shadows
     effects, free, held = prepare(capture.mesh, capture.material, shadows=shadows, **settings)
     noise = capture_noise(capture)
     observations = capture_observations(capture)

@@ -12,6 +12,7 @@ from lightfit.raster import GBuffer, rasterize
 from lightfit.scene import Camera, LightRig, Material, Scene
 from lightfit.sensor import Sensor
 from lightfit.shading import shade
+from lightfit.shadows import with_visibility
 
 
 @functools.partial(jax.jit, static_argnames=("effects",))
@@ -32,10 +33,13 @@ def render(scene: Scene, camera: Camera, *, sensor: Sensor | None = None, effect
         scene: mesh, material and light rig.
         camera: OpenCV pinhole camera; ``H, W = camera.height, camera.width``.
         sensor: exposure and encoding; default linear with exposure 1.
-        effects: the terms to trace; default `Effects.of(scene)` (per-pixel Phong).
+        effects: the terms to trace; default `Effects.of(scene)` (per-pixel Phong; cast shadows for a
+            non-convex mesh or several objects, their visibility computed here).
         smooth_normals, cull_backfaces: passed to `rasterize`.
     """
     sensor = Sensor() if sensor is None else sensor
     effects = Effects.of(scene) if effects is None else effects
     gbuffer = rasterize(scene.mesh, camera, smooth_normals=smooth_normals, cull_backfaces=cull_backfaces)
+    if effects.shadows:  # visibility of the rig's lights, on the host (lightfit.shadows)
+        gbuffer = with_visibility(gbuffer, scene.mesh, scene.rig, vertices=effects.shading == "vertex")
     return render_gbuffer(gbuffer, scene.rig, scene.material, sensor, effects)

@@ -30,7 +30,7 @@ from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 
 _SCENE_KEYS = ("format_version", "name", "description", "mesh", "texture", "material", "rig", "fit",
-               "shading", "specular_model", "sensor", "images", "cameras")
+               "shading", "specular_model", "sensor", "images", "cameras", "shadows")
 _TRANSFORMS_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h")
 MIN_SIGNAL_PIXELS = 16  # a photo needs this many usable pixels above the noise floor (`require_signal`)
 _DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -256,6 +256,7 @@ def read_capture(path: str | os.PathLike) -> Capture:
                 fit[key] = fit_node[key].boolean()
     shading = top["shading"].choice(SHADING_MODES) if top.has("shading") else "pixel"
     specular_model = top["specular_model"].choice(SPECULAR_MODELS) if top.has("specular_model") else "phong"
+    shadows = top["shadows"].boolean() if top.has("shadows") else None
     sensor, noise = _read_sensor(top.get("sensor"))
 
     if top.has("cameras") and top.has("images"):
@@ -275,4 +276,4 @@ def read_capture(path: str | os.PathLike) -> Capture:
     return Capture(root=root, mesh=mesh, material=material, rig_spec=rig_spec, ambient=ambient,
                    initial_ambient=initial_ambient, fit_shininess=fit["shininess"], fit_ks=fit["ks"],
                    fit_albedo_scale=fit["albedo_scale"], shading=shading, specular_model=specular_model,
-                   sensor=sensor, noise=noise, views=tuple(views), name=name)
+                   sensor=sensor, noise=noise, views=tuple(views), name=name, shadows=shadows)

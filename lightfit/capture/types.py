@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightfit.effects import Effects
+from lightfit.effects import Effects, shadows_for
 from lightfit.scene import (
     DEFAULT_AREA_SAMPLES,
     LIGHT_KINDS,
@@ -112,6 +112,8 @@ class Capture:
             ``read_sigma``).
         views: the photographs, in ``scene.json`` order.
         name: an optional scene name.
+        shadows: ``scene.json``'s optional ``"shadows"`` (true / false): force cast shadows on or off; absent
+            (``None``), they are traced for a non-convex mesh or several objects.
     """
 
     root: Path
@@ -129,6 +131,7 @@ class Capture:
     shading: str = "pixel"
     specular_model: str = "phong"
     name: str | None = None
+    shadows: bool | None = None
 
     @property
     def rig_kinds(self) -> tuple[str, ...]:
@@ -163,7 +166,8 @@ class Capture:
         ks = np.asarray(self.material.ks)
         return Effects(light_kinds=self.rig_kinds, ambient=bool(self.ambient and np.any(ka > 0)),
                        specular=bool(self.fit_ks or np.any(ks > 0)), specular_model=self.specular_model,
-                       shading=self.shading, albedo=self.mesh.albedo_source)
+                       shading=self.shading, albedo=self.mesh.albedo_source,
+                       shadows=shadows_for(self.mesh, self.shadows))
 
     def linear_pixels(self, view: View | int) -> np.ndarray:
         """A view's pixels as linear sensor values ``(H, W, 3)`` float32: sRGB decoded when the file is sRGB.

@@ -112,7 +112,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                   fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
                   cameras_format: str = "scene", mesh_file: str = "mesh.ply", name: str | None = None,
                   truth: Truth | None = None, float_suffix: str | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, shadows: bool | None = None) -> Path:
     """Write a capture folder (format_version 1); the whole folder appears at once (written to a temporary
     sibling folder, then renamed).
 
@@ -140,6 +140,8 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
             mesh needs UVs (``mesh.visual.uv``).
         fit_shininess, fit_ks, fit_albedo_scale: the ``fit`` block.
         shading, specular_model: the shading model the photos follow.
+        shadows: write ``"shadows": true/false`` (force cast shadows on/off in the fit); ``None`` writes
+            nothing (derived from the mesh).
         cameras_format: ``"scene"`` (cameras inside scene.json) or ``"transforms"`` (a NeRF-style
             ``transforms.json``, OpenGL convention, with explicit ``fl_x, fl_y, cx, cy, w, h``).
         mesh_file: the mesh's file name (its suffix picks the format).
@@ -190,7 +192,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                                   "albedo_scale": bool(fit_albedo_scale)},
                              shading=shading, specular_model=specular_model, cameras_format=cameras_format,
                              mesh_file=mesh_file, name=name, truth=truth,
-                             suffix=_image_suffix(noise.bit_depth, float_suffix))
+                             suffix=_image_suffix(noise.bit_depth, float_suffix), shadows=shadows)
     return root
 
 
@@ -198,7 +200,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
 
 def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
                          texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
-                         suffix) -> None:
+                         suffix, shadows=None) -> None:
     import trimesh
 
     mesh_path, _ = resolve_inside(Node(mesh_file, "mesh", "write_capture"), root)
@@ -221,6 +223,7 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
     scene.update({
         "material": material_to_json(material), "rig": rig, "fit": fit, "shading": shading,
         "specular_model": specular_model,
+        **({} if shadows is None else {"shadows": bool(shadows)}),
         "sensor": {"color_space": "srgb" if sensor.srgb else "linear", "bit_depth": noise.bit_depth,
                    "exposure": float(sensor.exposure), "noise": noise_to_json(noise)},
     })
