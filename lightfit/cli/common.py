@@ -99,6 +99,9 @@ def add_solver_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--pixel-fraction", type=fraction, default=1.0,
                        help="fit a random fraction of the usable pixels (default 1)")
     group.add_argument("--seed", type=int, default=0, help="seed of the starts and pixel subsampling")
+    group.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
+                       help="force cast shadows on (--shadows) or off (--no-shadows); default: the capture's "
+                            "\"shadows\", else on for a non-convex mesh or several objects")
 
 
 def compilation_cache(args: argparse.Namespace):

@@ -82,6 +82,7 @@ class FitSettings:
     robust: str | None = None
     pixel_fraction: float = 1.0
     seed: int = 0
+    shadows: bool | None = None
 
     @classmethod
     def from_args(cls, args, out: Path) -> FitSettings:
@@ -93,7 +94,8 @@ class FitSettings:
                    linear_solver=getattr(args, "linear_solver", "cholesky"),
                    max_steps=getattr(args, "max_steps", 100), starts=getattr(args, "starts", 4),
                    robust=None if robust == "none" else robust,
-                   pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0))
+                   pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0),
+                   shadows=getattr(args, "shadows", None))
 
     def options(self):
         from lightfit import FitOptions
@@ -102,7 +104,7 @@ class FitSettings:
         # it steps the solver once more in Python.
         return FitOptions(solver=self.solver, linear_solver=self.linear_solver, max_steps=self.max_steps,
                           n_starts=self.starts, robust=self.robust, pixel_fraction=self.pixel_fraction,
-                          seed=self.seed, record_history=self.plots)
+                          seed=self.seed, record_history=self.plots, shadows=self.shadows)
 
 
 @dataclasses.dataclass
@@ -159,7 +161,8 @@ def result_extra(capture, path: Path, name: str, view, settings: FitSettings, ti
         "options": {"solver": settings.solver, "linear_solver": settings.linear_solver,
                     "max_steps": settings.max_steps, "starts": settings.starts, "robust": settings.robust,
                     "pixel_fraction": settings.pixel_fraction, "seed": settings.seed,
-                    "per_image": settings.per_image, "precision": settings.precision},
+                    "per_image": settings.per_image, "precision": settings.precision,
+                    "shadows": settings.shadows},
         "versions": versions(),
         "timing": timing,
     }
