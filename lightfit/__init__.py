@@ -6,7 +6,16 @@ The public surface is re-exported here; modules are free to change behind it.
 
 from lightfit.effects import Effects, traced_primitives, traced_terms
 from lightfit.engine import solve_rig
-from lightfit.fitting import BatchStats, fit, fit_batch, fit_captures, fit_observations, fit_problem, prepare
+from lightfit.fitting import (
+    BatchStats,
+    fit,
+    fit_batch,
+    fit_captures,
+    fit_observations,
+    fit_problem,
+    fit_shadowed,
+    prepare,
+)
 from lightfit.geometry import angle_between_deg
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
 from lightfit.options import FitOptions
@@ -28,10 +37,12 @@ from lightfit.scene import (
     PointLight,
     Scene,
     area_light_axes,
+    area_samples_for,
     intrinsics,
 )
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
 from lightfit.shading import area_light_samples, shade, shade_light, shade_surface
+from lightfit.shadows import needs_shadows, with_visibility
 from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 
 __version__ = "0.1.0"
@@ -40,10 +51,12 @@ __all__ = [
     "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects",
     "FitOptions", "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material",
     "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor",
-    "Surface", "angle_between_deg", "area_light_axes", "area_light_samples", "build_problem",
+    "Surface", "angle_between_deg", "area_light_axes", "area_light_samples", "area_samples_for",
+    "build_problem",
     "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
-    "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "prepare", "rasterize", "render",
+    "fit_problem", "fit_report", "fit_shadowed", "intrinsics", "linear_to_srgb", "needs_shadows", "prepare",
+    "rasterize", "render",
     "render_gbuffer", "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light",
     "shade_surface", "solve_rig", "srgb_to_linear",
-    "traced_primitives", "traced_terms", "__version__",
+    "traced_primitives", "traced_terms", "with_visibility", "__version__",
 ]
