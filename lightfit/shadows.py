@@ -256,19 +256,24 @@ def light_visibility(mesh: Mesh, position: Float[Array, "N 3"], normal: Float[Ar
     """Visibility ``(N, S)`` (0 or 1, host NumPy in the mesh's dtype) of one light's ``S`` samples (1 for
     directional and point lights, ``samples_per_side**2`` for an area light) from points ``position`` with
     unit normals ``normal`` (world space). ``bias`` is in world units (default `SHADOW_BIAS` x the mesh's
-    radius)."""
+    radius). Points whose normal faces away from a sample get 1 without a ray: the shading's
+    ``max(N.L, 0)`` already zeroes them (so the visibility only says which facing points are shadowed)."""
     vertices = np.asarray(mesh.vertices)
     dtype = vertices.dtype
     if bias is None:
         center = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
         bias = SHADOW_BIAS * float(np.max(np.linalg.norm(vertices - center, axis=1)))
-    origins = np.asarray(position, np.float64) + bias * np.asarray(normal, np.float64)  # (N, 3)
+    normal = np.asarray(normal, np.float64)
+    origins = np.asarray(position, np.float64) + bias * normal  # (N, 3)
     targets, at_infinity = light_targets(light)
     targets = np.asarray(targets, np.float64)
     triangles = np.asarray(vertices, np.float64)[np.asarray(mesh.faces)]
     seen = np.ones((len(origins), len(targets)), dtype)
     for k, target in enumerate(targets):
-        seen[:, k] = np.where(cast_shadow_rays(triangles, origins, target, at_infinity), 0.0, 1.0)
+        toward = np.broadcast_to(target, origins.shape) if at_infinity else target - origins
+        facing = np.flatnonzero(np.einsum("ij,ij->i", normal, toward) > 0)  # the others reflect nothing
+        blocked = cast_shadow_rays(triangles, origins[facing], target, at_infinity)
+        seen[facing, k] = np.where(blocked, 0.0, 1.0)
     return seen
 
 
