@@ -97,8 +97,8 @@ def _cases(size: int):
     cases = []
     for name in ("hard_shadow_grazing", "hard_shadow_close_point", "hard_shadow_two_objects"):
         cases.append(dataclasses.replace(get_spec(name), size=size))
-    cases.append(dataclasses.replace(get_spec("hard_shadow_two_objects"), name="two_objects_upper_left",
-                                     lights=(LightPlacement("directional", 70.0, 110.0),), seed=311))
+    cases.append(dataclasses.replace(get_spec("hard_shadow_two_objects"), name="two_objects_higher",
+                                     lights=(LightPlacement("directional", 60.0, 75.0),), seed=311))
     return cases
 
 

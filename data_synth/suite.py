@@ -258,10 +258,11 @@ def suite() -> list[CaptureSpec]:
         CaptureSpec("hard_shadow_grazing", "blob", "hard", lights=(_d(75, 60),), ambient=0.05, ks=0.0,
                     shininess=8.0, noise=0.005, seed=308, size=96,
                     description="a light grazing the blob's bumps (75 deg): long cast shadows"),
-        CaptureSpec("hard_shadow_close_point", "torus", "hard", lights=(_p(20, 0, 1.0, distance=1.6),),
+        CaptureSpec("hard_shadow_close_point", "torus", "hard", lights=(_p(70, 180, 1.0, distance=1.4),),
                     ambient=0.05, ks=0.0, shininess=8.0, noise=0.005, seed=309, size=96,
-                    description="a point light 1.6 radii from the torus' center, over its hole"),
-        CaptureSpec("hard_shadow_two_objects", "two_objects", "hard", lights=(_d(60, 75),), ambient=0.05,
+                    description="a point light 1.4 radii from the torus' center, low below it: the near side "
+                                "of the ring shadows the far side (~9% of the pixels)"),
+        CaptureSpec("hard_shadow_two_objects", "two_objects", "hard", lights=(_d(70, 110),), ambient=0.05,
                     ks=0.0, shininess=8.0, noise=0.005, seed=310, size=96,
                     description="the sphere's shadow falls on the box"),
     ]
