@@ -197,6 +197,10 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                                    shading=shading, specular_model=specular_model, shadows=shadows)
     clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, shading=shading,
                                    specular_model=specular_model, shadows=shadows)
+    extra = dict(extra or {})
+    if any(n is not None for n in model_samples):  # the grid the photos were rendered with, per light
+        extra["render_area_samples"] = [light.samples_per_side if light.kind == "area" else None
+                                        for light in rig.lights]
     rig = LightRig([light if n is None else AreaLight(light.center, light.normal, light.size, light.intensity,
                                                       samples_per_side=n)
                     for light, n in zip(rig.lights, model_samples, strict=True)], rig.ambient)
@@ -206,7 +210,7 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                        sensor=Sensor(exposure=exposure, srgb=noise.srgb), noise=noise, clean=tuple(clean),
                        images=tuple(images), coverage=tuple(coverage),
                        seed=None if isinstance(seed, np.random.Generator) else int(seed), shading=shading,
-                       specular_model=specular_model, extra=dict(extra or {}), shadows=shadows)
+                       specular_model=specular_model, extra=extra, shadows=shadows)
 
 
 def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None = None, masks: bool = False,

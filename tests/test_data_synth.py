@@ -238,7 +238,8 @@ def test_hard_cases_are_what_they_say(name, check):
 
 
 def test_written_spec_reads_back_and_rerenders(tmp_path):
-    """The capture reader plus lightfit's forward model with the true rig reproduce the clean images."""
+    """The capture reader plus lightfit's forward model with the true rig reproduce the clean images (with the
+    area-light grid the photos were rendered with, finer than the one the capture states for the fit)."""
     spec = ds.get_spec("realistic_two_objects").replace(size=SMALL)
     synth = ds.build(spec)
     folder = ds.write_spec(spec, tmp_path / spec.name)
@@ -249,9 +250,15 @@ def test_written_spec_reads_back_and_rerenders(tmp_path):
     assert truth.extra["spec"] == spec.name and truth.extra["tier"] == "realistic"
     assert len(capture.views) == 3 and all(view.mask is not None for view in capture.views)
     sensor = lf.Sensor(exposure=capture.sensor.exposure, srgb=False)
+    grids = truth.extra["render_area_samples"]
+    rendered = lf.LightRig([light if n is None else lf.AreaLight(light.center, light.normal, light.size,
+                                                                 light.intensity, samples_per_side=n)
+                            for light, n in zip(truth.rig.lights, grids, strict=True)], truth.rig.ambient)
+    assert any(n is not None and n >= light.samples_per_side for light, n in zip(truth.rig.lights, grids,
+                                                                                  strict=True))
     for view, clean, stored in zip(capture.views, synth.clean, synth.images, strict=True):
         np.testing.assert_array_equal(view.pixels, stored.astype(np.float32) / 255)
-        image = lf.render(capture.scene(truth.rig), view.camera, sensor=sensor, effects=capture.effects())
+        image = lf.render(capture.scene(rendered), view.camera, sensor=sensor, effects=capture.effects())
         np.testing.assert_allclose(np.asarray(image), clean, atol=2e-5)
 
 
