@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 import time
 from pathlib import Path
@@ -131,10 +132,11 @@ def accuracy_rows(size: int) -> list[dict]:
                 std = float(np.sqrt(np.mean(np.square(
                     [s for n, s in zip(result.names, result.std, strict=True)
                      if n.startswith("lights[0].position")])))) / radius
-            solves = next((w.split(" solve")[0].split()[-1] for w in result.held
-                           if w.startswith("shadows:")), "1")
+            words = next((w for w in result.held if w.startswith("shadows:")), "")
+            found = re.search(r"(\d+) solve\(s\); (\d+) pixels", words)
+            solves, excluded = (int(found[1]), int(found[2])) if found else (1, 0)
             rows.append(dict(section="accuracy", case=spec.name, scene=spec.scene, kind=truth.kind, size=size,
-                             shadows=shadows, error=error, unit=unit_name, std=std,
+                             shadows=shadows, excluded_pixels=excluded, error=error, unit=unit_name, std=std,
                              error_in_std=error / std if std else float("nan"),
                              reduced_chi2=result.reduced_chi2, status=result.status, solves=solves,
                              time_s=seconds))
@@ -165,7 +167,8 @@ def main(argv=None) -> int:
         sections.append(("Fits with and without the effect", markdown_table(accuracy, [
             ("case", "case"), ("kind", "light"), ("size", "px"), ("shadows", "shadows"), ("error", "error"),
             ("unit", "unit"), ("std", "std error"), ("error_in_std", "error / std"),
-            ("reduced_chi2", "reduced chi2"), ("solves", "solves"), ("status", "status"),
+            ("reduced_chi2", "reduced chi2"), ("solves", "solves"), ("excluded_pixels", "excluded px"),
+            ("status", "status"),
             ("time_s", "time s")])))
     write_markdown(output_path(args.out, "shadows", ".md"), "Cast shadows: cost and accuracy", machine,
                    sections)
