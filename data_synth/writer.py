@@ -25,9 +25,10 @@ from lightfit.capture import LightSpec, Truth, load_mesh, write_capture
 from lightfit.effects import Effects
 from lightfit.raster import rasterize
 from lightfit.render import render_gbuffer
-from lightfit.scene import Camera, LightRig, Material, Mesh, Scene
+from lightfit.scene import AreaLight, Camera, LightRig, Material, Mesh, Scene, with_area_samples
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np, srgb_to_linear_np
 from lightfit.shading import shade
+from lightfit.shadows import with_visibility
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -48,6 +49,8 @@ class Synthesized:
         seed: the seed the noise was drawn with (``None`` if a generator was passed).
         shading, specular_model: the shading model rendered.
         extra: JSON-compatible notes written to ``truth.json`` (spec name, tier, clipped fraction, ...).
+        shadows: cast shadows as forced when rendering (``None``: derived from the mesh); the capture
+            states a forced value so that the fit matches.
     """
 
     geometry: SceneGeometry
@@ -64,6 +67,7 @@ class Synthesized:
     shading: str = "pixel"
     specular_model: str = "phong"
     extra: dict = dataclasses.field(default_factory=dict)
+    shadows: bool | None = None
 
     @property
     def clipped_fraction(self) -> float:
@@ -99,21 +103,34 @@ def stored_mesh(geometry: SceneGeometry) -> Mesh:
         return load_mesh(path, texture=texture)
 
 
-def _effects(scene: Scene, shading: str, specular_model: str) -> Effects:
-    return Effects.of(scene, shading=shading, specular_model=specular_model)
+#: Relative irradiance error of the area-light grid the photos are rendered with (`area_samples_for`).
+TRUTH_AREA_TOLERANCE = 1e-3
+
+
+def _effects(scene: Scene, shading: str, specular_model: str, shadows: bool | None = None) -> Effects:
+    return Effects.of(scene, shading=shading, specular_model=specular_model, shadows=shadows)
+
+
+def _gbuffer(mesh: Mesh, camera: Camera, rig: LightRig, effects: Effects):
+    """The camera's G-buffer, with the rig's visibility when the effects call for cast shadows."""
+    gbuffer = rasterize(mesh, camera)
+    if effects.shadows:
+        gbuffer = with_visibility(gbuffer, mesh, rig, vertices=effects.shading == "vertex")
+    return gbuffer
 
 
 def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
                          exposure: float = 1.0, peak: float | None = None, clip_fraction: float | None = None,
-                         shading: str = "pixel", specular_model: str = "phong") -> LightRig:
+                         shading: str = "pixel", specular_model: str = "phong",
+                         shadows: bool | None = None) -> LightRig:
     """Scale every intensity of ``rig`` so that the brightest covered pixel of all views reaches ``peak`` (of
     full scale, after exposure), or so that a fraction ``clip_fraction`` of the covered pixels is clipped."""
     if (peak is None) == (clip_fraction is None):
         raise ValueError("normalize_brightness: give exactly one of peak and clip_fraction")
-    effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model)
+    effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model, shadows)
     values = []
     for camera in cameras:
-        gbuffer = rasterize(mesh, camera)
+        gbuffer = _gbuffer(mesh, camera, rig, effects)
         radiance = np.asarray(shade(gbuffer, rig, material, effects), np.float64) * exposure
         values.append(radiance.max(axis=2)[np.asarray(gbuffer.mask)])
     values = np.concatenate(values)
@@ -126,15 +143,18 @@ def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, m
 
 
 def render_clean(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
-                 exposure: float = 1.0, shading: str = "pixel", specular_model: str = "phong"
-                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Noiseless exposed linear images ``(H, W, 3)`` float32 (clipped at 1) and coverage masks, per camera."""
+                 exposure: float = 1.0, shading: str = "pixel", specular_model: str = "phong",
+                 shadows: bool | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Noiseless exposed linear images ``(H, W, 3)`` float32 (clipped at 1) and coverage masks, per camera.
+
+    ``shadows``: render cast shadows (default: when the mesh calls for them, `lightfit.effects.shadows_for`).
+    """
     scene = Scene(mesh, material, rig=rig)
-    effects = _effects(scene, shading, specular_model)
+    effects = _effects(scene, shading, specular_model, shadows)
     sensor = Sensor(exposure=exposure, srgb=False)
     images, coverage = [], []
     for camera in cameras:
-        gbuffer = rasterize(mesh, camera)
+        gbuffer = _gbuffer(mesh, camera, rig, effects)
         images.append(np.asarray(render_gbuffer(gbuffer, rig, material, sensor, effects), np.float32))
         coverage.append(np.asarray(gbuffer.mask))
     return images, coverage
@@ -144,7 +164,7 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                noise: NoiseModel, seed: int | np.random.Generator = 0, exposure: float = 1.0,
                peak: float | None = 0.85, clip_fraction: float | None = None, shading: str = "pixel",
                specular_model: str = "phong", mesh: Mesh | None = None,
-               extra: dict | None = None) -> Synthesized:
+               extra: dict | None = None, shadows: bool | None = None) -> Synthesized:
     """Render ``geometry`` lit by ``rig`` from every camera, normalize the brightness, add noise.
 
     Args:
@@ -160,22 +180,37 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
         shading, specular_model: the shading model.
         mesh: the `lightfit.Mesh` to render (default `stored_mesh(geometry)`; pass it to save the round trip).
         extra: notes for ``truth.json``.
+        shadows: render cast shadows; default on for a non-convex mesh or several objects.
     """
     mesh = stored_mesh(geometry) if mesh is None else mesh
     cameras = tuple(cameras)
+    # Area lights: the photos are rendered with a grid fine enough for TRUTH_AREA_TOLERANCE, the capture
+    # states the grid for the default tolerance (the fit's model): fits are tested against a better truth
+    # than their own approximation.
+    vertices = np.asarray(mesh.vertices)
+    model_samples = [light.samples_per_side if light.kind == "area" else None
+                     for light in with_area_samples(rig, vertices).lights]
+    rig = with_area_samples(rig, vertices, tolerance=TRUTH_AREA_TOLERANCE)
     if peak is not None or clip_fraction is not None:
         rig = normalize_brightness(mesh, cameras, rig, material, exposure=exposure,
                                    peak=peak, clip_fraction=None if peak is not None else clip_fraction,
-                                   shading=shading, specular_model=specular_model)
+                                   shading=shading, specular_model=specular_model, shadows=shadows)
     clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, shading=shading,
-                                   specular_model=specular_model)
+                                   specular_model=specular_model, shadows=shadows)
+    extra = dict(extra or {})
+    if any(n is not None for n in model_samples):  # the grid the photos were rendered with, per light
+        extra["render_area_samples"] = [light.samples_per_side if light.kind == "area" else None
+                                        for light in rig.lights]
+    rig = LightRig([light if n is None else AreaLight(light.center, light.normal, light.size, light.intensity,
+                                                      samples_per_side=n)
+                    for light, n in zip(rig.lights, model_samples, strict=True)], rig.ambient)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     images = [apply_noise(image, noise, rng) for image in clean]
     return Synthesized(geometry=geometry, mesh=mesh, cameras=cameras, rig=rig, material=material,
                        sensor=Sensor(exposure=exposure, srgb=noise.srgb), noise=noise, clean=tuple(clean),
                        images=tuple(images), coverage=tuple(coverage),
                        seed=None if isinstance(seed, np.random.Generator) else int(seed), shading=shading,
-                       specular_model=specular_model, extra=dict(extra or {}))
+                       specular_model=specular_model, extra=extra, shadows=shadows)
 
 
 def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None = None, masks: bool = False,
@@ -195,4 +230,4 @@ def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None =
         texture=None if synth.geometry.texture is None else stored_texture(synth.geometry.texture),
         fit_shininess=fit_shininess, fit_ks=fit_ks, shading=synth.shading,
         specular_model=synth.specular_model, cameras_format=cameras_format, name=name or synth.geometry.name,
-        truth=synth.truth(), overwrite=overwrite)
+        truth=synth.truth(), overwrite=overwrite, shadows=synth.shadows)

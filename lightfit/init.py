@@ -224,7 +224,10 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     table = light_direction_table(problem, directions, seed)
     distinct_kinds = tuple(dict.fromkeys(kinds))
     # The first template of each kind stands for every light of that kind while searching.
-    proxies = [template.lights[kinds.index(kind)] for kind in distinct_kinds]
+    # (With cast shadows it is shaded with that light's visibility: the current round's, see
+    # `lightfit.fitting.fit_shadowed`.)
+    proxy_slots = [kinds.index(kind) for kind in distinct_kinds]
+    proxies = [template.lights[slot] for slot in proxy_slots]
     ladder = jnp.asarray(DISTANCE_LADDER, dtype)
     rungs = len(DISTANCE_LADDER)
     counts = [table.shape[0] * (1 if kind == "directional" else rungs) for kind in distinct_kinds]
@@ -251,10 +254,11 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         under material ``material_index``."""
         material = _take(materials, material_index)
         images = []
-        for proxy in proxies:
+        for slot, proxy in zip(proxy_slots, proxies, strict=True):
             light = place_light(proxy, cand_dir[index], ladder[cand_rung[index]] * problem.length_scale,
                                 problem.center)
-            images.append(problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects))
+            images.append(problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects,
+                                                         slot))
         picked = jnp.stack(images)[jnp.clip(cand_kind[index], 0, len(proxies) - 1)]
         return picked * w
 
@@ -262,7 +266,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         light = jax.vmap(lambda d, r: place_light(proxies[k], d, r * problem.length_scale, problem.center))(
             cand_dir[indices], ladder[cand_rung[indices]])
         return jax.vmap(lambda li: problem.exposure * shade_light(problem.gbuffer, li, material,
-                                                                  problem.effects))(light) * w
+                                                                  problem.effects, proxy_slots[k]))(light) * w
 
     ambient_image = jax.vmap(lambda m: problem.exposure * shade_ambient(
         problem.gbuffer, AmbientLight(jnp.ones(3, dtype)), m, problem.effects))(materials) * w  # (M, P, 3)
@@ -391,9 +395,9 @@ def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.nda
     """``(P, 3, K + 1)`` exposed model images of each light at unit intensity, and the ambient term (at unit
     ambient intensity; zeros when the effects trace no ambient) last."""
     columns = []
-    for light in rig.lights:
+    for index, light in enumerate(rig.lights):
         unit = eqx.tree_at(lambda li: li.intensity, light, jnp.ones_like(light.intensity))
-        columns.append(shade_light(problem.gbuffer, unit, material, problem.effects))
+        columns.append(shade_light(problem.gbuffer, unit, material, problem.effects, index))
     columns.append(shade_ambient(problem.gbuffer, AmbientLight(jnp.ones(3, problem.observed.dtype)), material,
                                  problem.effects))
     return problem.exposure * jnp.stack(columns, axis=-1)
