@@ -27,11 +27,19 @@ from lightfit.scene import (
     Mesh,
     PointLight,
     Scene,
+    SHLight,
     area_light_axes,
     intrinsics,
 )
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
-from lightfit.shading import area_light_samples, shade, shade_light, shade_surface
+from lightfit.shading import (
+    area_light_samples,
+    environment_basis,
+    shade,
+    shade_environment,
+    shade_light,
+    shade_surface,
+)
 from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 
 __version__ = "0.1.0"
@@ -39,11 +47,13 @@ __version__ = "0.1.0"
 __all__ = [
     "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects",
     "FitOptions", "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material",
-    "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor",
+    "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "SHLight", "Scene",
+    "Sensor",
     "Surface", "angle_between_deg", "area_light_axes", "area_light_samples", "build_problem",
     "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
     "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "prepare", "rasterize", "render",
     "render_gbuffer", "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light",
+    "shade_environment", "environment_basis",
     "shade_surface", "solve_rig", "srgb_to_linear",
     "traced_primitives", "traced_terms", "__version__",
 ]

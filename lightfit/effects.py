@@ -25,7 +25,7 @@ SpecularModel = Literal["phong", "blinn"]
 AlbedoSource = Literal["constant", "vertex", "texture"]
 
 #: The named scopes the shader opens, one per term.
-TERM_SCOPES = ("ambient", "directional", "point", "area", "diffuse", "specular", "attenuation")
+TERM_SCOPES = ("ambient", "directional", "point", "area", "environment", "diffuse", "specular", "attenuation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +41,8 @@ class Effects:
             interpolate the color).
         albedo: where the per-point albedo multiplier comes from (``"constant"``, ``"vertex"``,
             ``"texture"``).
+        environment: the SH order (0, 1 or 2) of the rig's environment (`lightfit.scene.SHLight`), or
+            ``None``: no environment term is traced.
     """
 
     light_kinds: tuple[str, ...] = ()
@@ -49,8 +51,12 @@ class Effects:
     specular_model: SpecularModel = "phong"
     shading: ShadingMode = "pixel"
     albedo: AlbedoSource = "constant"
+    environment: int | None = None
 
     def __post_init__(self):
+        if self.environment is not None and self.environment not in (0, 1, 2):
+            raise InvalidSceneError(f"effects.environment: expected an SH order 0, 1 or 2 or None, got "
+                                    f"{self.environment!r}")
         for kind in self.light_kinds:
             if kind not in LIGHT_KINDS:
                 raise InvalidSceneError(f"effects.light_kinds: unknown light kind {kind!r}; "
@@ -82,7 +88,8 @@ class Effects:
             specular = bool(np.any(np.asarray(material.ks) > 0))
         ambient = bool(np.any(np.asarray(material.ka) * np.asarray(scene.ambient.intensity) != 0))
         return cls(light_kinds=scene.rig.kinds, ambient=ambient, specular=specular,
-                   specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source)
+                   specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source,
+                   environment=scene.rig.environment_order)
 
     def check_rig(self, rig: LightRig) -> None:
         """Raise a clear error when a rig does not have the light kinds this `Effects` was made for."""
@@ -90,6 +97,10 @@ class Effects:
         if kinds != self.light_kinds:
             raise InvalidSceneError(f"lights: effects were derived for {self.light_kinds} but got {kinds}; "
                                     "derive them again with Effects.of(scene)")
+        if rig.environment_order != self.environment:
+            raise InvalidSceneError(f"environment: effects were derived for SH order {self.environment} but "
+                                    f"the rig's is {rig.environment_order}; derive them again with "
+                                    "Effects.of(scene)")
 
 
 def traced_terms(fn, *args, **kwargs) -> set[str]:

@@ -388,6 +388,45 @@ class AreaLight(eqx.Module):
             )
 
 
+class SHLight(eqx.Module):
+    """An environment: incoming radiance from every direction as real spherical harmonics of order 0, 1 or 2
+    per RGB channel (`lightfit.sh` states the basis, its normalization and the frame: world space, ``w``
+    the unit direction toward where the light comes from).
+
+    Diffuse reflection is ``kd * albedo * E(N)`` with the irradiance ``E`` by the SH convolution
+    (Ramamoorthi & Hanrahan 2001), in the same units as a `DirectionalLight`'s (a directional light is an
+    environment that is a delta in its direction). With a specular term the Phong lobe is convolved with the
+    environment at the view's mirror direction (see `lightfit.shading`). Order 0 with coefficient ``L00``
+    gives the image of an `AmbientLight` ``Ia`` with ``ka * Ia = kd * pi * 0.282095 * L00`` (diffuse part).
+
+    Attributes:
+        coefficients: ``((order + 1)^2, 3)`` radiance coefficients, linear RGB; the row count is the order
+            (static structure: 1, 4 or 9 rows).
+    """
+
+    coefficients: Float[Array, "n 3"] = eqx.field(converter=_float_array)
+
+    kind = "environment"
+
+    def __check_init__(self):
+        shape = self.coefficients.shape
+        if len(shape) != 2 or shape[1] != 3 or shape[0] not in (1, 4, 9):
+            raise InvalidSceneError(
+                f"environment.coefficients: expected shape (1|4|9, 3) (order 0, 1 or 2), got {shape}")
+
+    @property
+    def order(self) -> int:
+        """The SH order (static: from the coefficient count)."""
+        return {1: 0, 4: 1, 9: 2}[int(self.coefficients.shape[0])]
+
+    @classmethod
+    def zeros(cls, order: int) -> SHLight:
+        """An environment of ``order`` with all coefficients zero."""
+        if order not in (0, 1, 2):
+            raise InvalidSceneError(f"environment.order: expected 0, 1 or 2, got {order!r}")
+        return cls(np.zeros(((order + 1) ** 2, 3)))
+
+
 Light = Union[DirectionalLight, PointLight, AreaLight]
 LIGHT_KINDS: dict[str, type] = {"directional": DirectionalLight, "point": PointLight, "area": AreaLight}
 
@@ -406,22 +445,31 @@ def area_light_axes(normal: Float[ArrayLike, "3"]) -> tuple[Float[Array, "3"], F
 
 
 class LightRig(eqx.Module):
-    """All the light in a scene: one ambient term and any number of directional, point and area lights,
-    summed.
+    """All the light in a scene: one ambient term, any number of directional, point and area lights and at
+    most one SH environment (`SHLight`), summed.
 
-    The kinds and their order are the rig's static structure; their parameters are arrays. This is what a fit
-    recovers.
+    The kinds and their order (and the environment's order, or its absence) are the rig's static structure;
+    their parameters are arrays. This is what a fit recovers.
     """
 
     ambient: AmbientLight
     lights: tuple[Light, ...]
+    environment: SHLight | None = None
 
-    def __init__(self, lights=(), ambient: AmbientLight | None = None):
+    def __init__(self, lights=(), ambient: AmbientLight | None = None, environment: SHLight | None = None):
         self.ambient = AmbientLight() if ambient is None else ambient
         self.lights = tuple(lights)
         for index, light in enumerate(self.lights):
             if not isinstance(light, (DirectionalLight, PointLight, AreaLight)):
                 raise InvalidSceneError(f"rig.lights[{index}]: expected a light, got {type(light).__name__}")
+        if environment is not None and not isinstance(environment, SHLight):
+            raise InvalidSceneError(f"rig.environment: expected an SHLight, got {type(environment).__name__}")
+        self.environment = environment
+
+    @property
+    def environment_order(self) -> int | None:
+        """The environment's SH order, or ``None`` without one (static)."""
+        return None if self.environment is None else self.environment.order
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -436,12 +484,12 @@ class Scene(eqx.Module):
     rig: LightRig
 
     def __init__(self, mesh: Mesh, material: Material, lights=(), ambient: AmbientLight | None = None, *,
-                 rig: LightRig | None = None):
+                 rig: LightRig | None = None, environment: SHLight | None = None):
         self.mesh = mesh
         self.material = material
-        if rig is not None and (lights or ambient is not None):
-            raise InvalidSceneError("scene: give either rig or lights/ambient, not both")
-        self.rig = LightRig(lights, ambient) if rig is None else rig
+        if rig is not None and (lights or ambient is not None or environment is not None):
+            raise InvalidSceneError("scene: give either rig or lights/ambient/environment, not both")
+        self.rig = LightRig(lights, ambient, environment) if rig is None else rig
 
     @property
     def lights(self) -> tuple[Light, ...]:
@@ -450,3 +498,7 @@ class Scene(eqx.Module):
     @property
     def ambient(self) -> AmbientLight:
         return self.rig.ambient
+
+    @property
+    def environment(self) -> SHLight | None:
+        return self.rig.environment

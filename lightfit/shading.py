@@ -9,6 +9,19 @@ where ``albedo`` is the mesh's vertex color or texture multiplier (1 without eit
 ``att`` is 1 for directional lights, ``1 / (c + l d + q d^2)`` for point lights and, for area lights, the
 midpoint-rule weight of each sample (``cell_area * max(cos_emit, 0) / d^2``; see `AreaLight`).
 
+An SH environment (`lightfit.scene.SHLight`, coefficients ``L_i`` per channel, `lightfit.sh` for the basis
+and frame) adds, per channel::
+
+    kd * albedo * sum_i A_l L_i Y_i(N)  +  ks * sum_i h_l(n) L_i Y_i(R_v)          (R_v = 2 (N.V) N - V)
+
+The first term is the exact irradiance of the band-limited environment (Ramamoorthi & Hanrahan's
+clamped-cosine constants ``A_l``). The second is the Phong lobe ``max(R_v . w, 0)^n`` convolved with the
+environment (Funk-Hecke, `lightfit.sh.phong_lobe`): the same lobe a directional light sees (``(R.V)^n`` with
+``R`` the mirror of ``L`` equals ``(R_v.L)^n``), with one approximation: the factor ``[N.L > 0]`` is dropped,
+so light from below the horizon that still falls in the lobe counts (small for ``n >~ 10`` away from grazing
+views). Blinn-Phong uses the Phong lobe of exponent ``n / 4`` (the usual equivalence of the two lobes). Both
+terms are linear in the coefficients (`environment_basis`).
+
 Only the terms the `Effects` call for are traced; each sits in a named scope (`lightfit.effects.TERM_SCOPES`).
 All functions are pure, jit-able and differentiable in every light and material parameter, with finite
 gradients everywhere thanks to `lightfit.numerics`.
@@ -20,10 +33,19 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from lightfit import sh
 from lightfit.effects import Effects
 from lightfit.numerics import dot, positive_part, safe_divide, safe_norm, safe_normalize, safe_pow
 from lightfit.raster import GBuffer, Surface
-from lightfit.scene import AreaLight, DirectionalLight, LightRig, Material, PointLight, area_light_axes
+from lightfit.scene import (
+    AreaLight,
+    DirectionalLight,
+    LightRig,
+    Material,
+    PointLight,
+    SHLight,
+    area_light_axes,
+)
 
 
 def _reflected(normal, view_dir, to_light, kd, material: Material, effects: Effects):
@@ -96,6 +118,33 @@ def _light_radiance(light, surface: Surface, material: Material, effects: Effect
         return _LIGHT_TERMS[light.kind](light, surface, kd, material, effects)
 
 
+def environment_response(surface: Surface, material: Material, effects: Effects, order: int
+                         ) -> Float[Array, "... 3 n"]:
+    """Radiance ``(..., 3, (order + 1)^2)`` toward the camera per unit SH coefficient (module docstring): the
+    environment's image is ``sum_i response[..., c, i] * L[i, c]`` per channel ``c``."""
+    kd = material.kd * surface.albedo
+    dtype = surface.position.dtype
+    with jax.named_scope("environment"):
+        with jax.named_scope("diffuse"):
+            response = kd[..., :, None] * (sh.basis(surface.normal, order)
+                                           * sh.cosine_lobe(order, dtype))[..., None, :]
+        if effects.specular:
+            with jax.named_scope("specular"):
+                n_dot_v = dot(surface.normal, surface.view_dir)
+                mirror = 2.0 * n_dot_v[..., None] * surface.normal - surface.view_dir
+                exponent = material.shininess if effects.specular_model == "phong" else material.shininess / 4
+                lobe = sh.basis(mirror, order) * sh.phong_lobe(exponent, order)
+                response = response + material.ks[:, None] * lobe[..., None, :]
+    return response
+
+
+def _environment_radiance(environment: SHLight, surface: Surface, material: Material,
+                          effects: Effects) -> Float[Array, "... 3"]:
+    response = environment_response(surface, material, effects, environment.order)
+    with jax.named_scope("environment"):
+        return jnp.einsum("...ci,ic->...c", response, environment.coefficients)
+
+
 def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Float[Array, "... 3"]:
     with jax.named_scope("ambient"):
         return material.ka * rig.ambient.intensity * surface.albedo
@@ -110,6 +159,8 @@ def shade_surface(surface: Surface, rig: LightRig, material: Material,
         radiance = radiance + _ambient_radiance(surface, rig, material)
     for light in rig.lights:
         radiance = radiance + _light_radiance(light, surface, material, effects)
+    if effects.environment is not None:
+        radiance = radiance + _environment_radiance(rig.environment, surface, material, effects)
     return radiance
 
 
@@ -140,6 +191,30 @@ def shade_ambient(gbuffer: GBuffer, ambient, material: Material, effects: Effect
         return jnp.zeros_like(gbuffer.surface.position)
     rig = LightRig((), ambient)
     return _on_gbuffer(gbuffer, lambda surface: _ambient_radiance(surface, rig, material), effects)
+
+
+def shade_environment(gbuffer: GBuffer, environment: SHLight, material: Material,
+                      effects: Effects) -> Float[Array, "... 3"]:
+    """The radiance ``(..., 3)`` of an SH environment alone on a G-buffer, 0 on background (``effects`` gives
+    the specular term and model; its ``environment`` field is not checked)."""
+    def shade_points(surface):
+        return _environment_radiance(environment, surface, material, effects)
+
+    return _on_gbuffer(gbuffer, shade_points, effects)
+
+
+def environment_basis(gbuffer: GBuffer, material: Material, effects: Effects, order: int
+                      ) -> Float[Array, "... 3 n"]:
+    """Per unit SH coefficient, the image ``(..., 3, (order + 1)^2)`` on a G-buffer (0 on background): the
+    columns of the closed-form solve and of the Jacobian (the image is linear in the coefficients)."""
+    n = sh.num_coefficients(order)
+
+    def flat(surface):
+        response = environment_response(surface, material, effects, order)
+        return response.reshape(response.shape[:-2] + (3 * n,))
+
+    images = _on_gbuffer(gbuffer, flat, effects)
+    return images.reshape(images.shape[:-1] + (3, n))
 
 
 def _on_gbuffer(gbuffer: GBuffer, shade_points, effects: Effects) -> Float[Array, "... 3"]:
