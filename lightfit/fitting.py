@@ -44,6 +44,7 @@ from lightfit.scene import (
     Material,
     Mesh,
     PointLight,
+    SHLight,
 )
 from lightfit.sensor import NoiseModel, Sensor
 from lightfit.uncertainty import result_from_output
@@ -53,20 +54,29 @@ from lightfit.uncertainty import result_from_output
 
 def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: bool = False,
                     albedo_scale: bool = False, effects: Effects) -> tuple[FreeParameters, tuple[str, ...]]:
-    """The free parameters a fit can support with these effects, and what is held and why (in words)."""
+    """The free parameters a fit can support with these effects, and what is held and why (in words).
+
+    With an SH environment (``effects.environment``) its coefficients are free and the constant ambient is
+    not: the ambient is the environment's band 0 (one gauge), held at its initial value (zero unless the
+    capture gives one)."""
     kinds = tuple(kinds)
     for index, kind in enumerate(kinds):
         if kind not in LIGHT_KINDS:
             raise InvalidSceneError(f"rig.lights[{index}].kind: unknown light kind {kind!r}; "
                                     f"expected one of {sorted(LIGHT_KINDS)}")
     held = []
+    if effects.environment is not None and ambient:
+        held.append("ambient.intensity: not fitted separately (gauge: the constant ambient is the SH "
+                    "environment's band 0, environment.L[0,0]); held at its initial value")
+        ambient = False
     if shininess and not effects.specular:
         held.append("material.shininess: held (ks = 0, no specular term): shininess is not identifiable")
         shininess = False
     if ks and not effects.specular:
         held.append("material.ks_scale: held (ks = 0, no specular term)")
         ks = False
-    free = FreeParameters(kinds, ambient=ambient, shininess=shininess, ks=ks, albedo_scale=albedo_scale)
+    free = FreeParameters(kinds, ambient=ambient, shininess=shininess, ks=ks, albedo_scale=albedo_scale,
+                          environment=effects.environment)
     if free.held_intensity is not None:
         held.append(f"lights[{free.held_intensity}].intensity: held at its initial value (gauge: with the "
                     "albedo scale free only albedo x intensity is identifiable)")
@@ -76,10 +86,12 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
 def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
             ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False,
             fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
-            specular: bool | None = None
+            specular: bool | None = None, environment: int | None = None
             ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
     """The effects to trace, the free parameters and what is held (in words) for a fit of this rig: the one
-    place where both are derived for a fit."""
+    place where both are derived for a fit. ``environment`` is the SH order (0, 1, 2) of an environment to
+    fit, or ``None`` (default: the initial rig's, if any); with one the ambient is not free (see
+    `free_parameters`)."""
     if kinds is None:
         if initial_rig is None:
             raise InvalidSceneError("fit: give the light kinds to fit (kinds=...) or an initial_rig")
@@ -89,9 +101,19 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
         raise InvalidSceneError(f"fit: initial_rig has lights {initial_rig.kinds}, kinds says {kinds}")
     if specular is None:
         specular = bool(np.any(np.asarray(material.ks) > 0)) or fit_ks
+    if environment is None and initial_rig is not None:
+        environment = initial_rig.environment_order
+    if initial_rig is not None and initial_rig.environment_order != environment:
+        raise InvalidSceneError(f"fit: initial_rig's SH environment has order "
+                                f"{initial_rig.environment_order}, environment says {environment}")
     fixed_ambient = initial_rig is not None and bool(np.any(np.asarray(initial_rig.ambient.intensity) > 0))
-    effects = Effects(light_kinds=kinds, ambient=ambient or fixed_ambient, specular=specular,
-                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source)
+    if environment is not None:
+        ambient_traced = fixed_ambient  # the ambient is held (gauge): traced only when it is not zero
+    else:
+        ambient_traced = ambient or fixed_ambient
+    effects = Effects(light_kinds=kinds, ambient=ambient_traced, specular=specular,
+                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source,
+                      environment=environment)
     free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
                                  albedo_scale=fit_albedo_scale, effects=effects)
     return effects, free, held
@@ -111,12 +133,17 @@ def default_light(kind: str, samples_per_side: int = DEFAULT_AREA_SAMPLES):
     raise InvalidSceneError(f"unknown light kind {kind!r}; expected one of {sorted(LIGHT_KINDS)}")
 
 
-def template_rig(kinds, *, initial_rig: LightRig | None = None, templates: tuple | None = None) -> LightRig:
+def template_rig(kinds, *, initial_rig: LightRig | None = None, templates: tuple | None = None,
+                 environment: int | None = None) -> LightRig:
     """The engine's template for a rig of ``kinds``: the initial rig when given (its geometry is then the
     first start), else per light ``templates[i]`` (a light whose fixed attributes are kept) or
-    `default_light`; the ambient is the initial rig's (held when the ambient is not free) or zero."""
+    `default_light`; the ambient is the initial rig's (held when the ambient is not free) or zero; an SH
+    environment of order ``environment`` (zero coefficients: the closed form solves them) when given."""
     kinds = tuple(kinds)
     if initial_rig is not None:
+        if initial_rig.environment_order != environment:
+            raise InvalidSceneError(f"fit: initial_rig's SH environment has order "
+                                    f"{initial_rig.environment_order}, the fit expects {environment}")
         return initial_rig
     templates = tuple(templates) if templates is not None else (None,) * len(kinds)
     if len(templates) != len(kinds):
@@ -126,13 +153,13 @@ def template_rig(kinds, *, initial_rig: LightRig | None = None, templates: tuple
         if template is not None and template.kind != kind:
             raise InvalidSceneError(f"fit: lights[{index}] is {kind}, its template is {template.kind}")
         lights.append(template if template is not None else default_light(kind))
-    return LightRig(lights, AmbientLight(0.0))
+    return LightRig(lights, AmbientLight(0.0), None if environment is None else SHLight.zeros(environment))
 
 
 def engine_input(problem: Problem, free: FreeParameters, *, initial_rig: LightRig | None = None,
                  templates: tuple | None = None, noise: NoiseModel | None = None) -> EngineInput:
     """One member's engine input."""
-    rig = template_rig(free.kinds, initial_rig=initial_rig, templates=templates)
+    rig = template_rig(free.kinds, initial_rig=initial_rig, templates=templates, environment=free.environment)
     dtype = problem.observed.dtype
     rig = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype,
                                                                                     jnp.floating) else x, rig)
@@ -294,7 +321,8 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
                      noise: NoiseModel | None = None, ambient: bool = True, fit_shininess: bool = True,
                      fit_ks: bool = False, fit_albedo_scale: bool = False, shading: str = "pixel",
                      specular_model: str = "phong", options: FitOptions = FitOptions(),
-                     specular: bool | None = None, templates: tuple | None = None) -> FitResult:
+                     specular: bool | None = None, templates: tuple | None = None,
+                     environment: int | None = None) -> FitResult:
     """Fit one light rig shared by all ``observations`` (a joint multi-view fit).
 
     Args:
@@ -311,12 +339,14 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
         specular: force the specular term on/off (default: on when ``material.ks > 0`` or ``fit_ks``).
         templates: per light, a light (or ``None``) whose fixed attributes the fit keeps (point attenuation;
             area size, normal and samples); default the initial rig's lights.
+        environment: SH order (0, 1 or 2) of an environment to fit with the lights (its 3 (order + 1)^2
+            coefficients free, the constant ambient then not fitted: it is the band 0), or ``None``.
     """
     start = time.perf_counter()
     effects, free, held = prepare(mesh, material, kinds=kinds, initial_rig=initial_rig, ambient=ambient,
                                   fit_shininess=fit_shininess, fit_ks=fit_ks,
                                   fit_albedo_scale=fit_albedo_scale, shading=shading,
-                                  specular_model=specular_model, specular=specular)
+                                  specular_model=specular_model, specular=specular, environment=environment)
     sensor = Sensor() if sensor is None else sensor
     problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
                                pixel_fraction=options.pixel_fraction, seed=options.seed)

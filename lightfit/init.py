@@ -10,10 +10,10 @@
    and area lights placed along them at distances from just above the surface to 100 radii; the first light
    tries every distance along both closed-form directions), combined over lights by a seeded plan
    (`candidate_plan`, host data), and crossed with a few shininess values.
-4. **Closed-form intensities.** For fixed geometry and shininess the image is linear in every intensity and
-   the ambient term, per channel, so each candidate gets its best intensities from a small weighted
-   least-squares solve; all candidates are scored inside the compiled fit (`score_candidates`), and the best
-   few start the nonlinear solver.
+4. **Closed-form intensities.** For fixed geometry and shininess the image is linear in every intensity,
+   the ambient term and an SH environment's coefficients (signed: not clamped), per channel, so each candidate
+   gets its best intensities from a small weighted least-squares solve; all candidates are scored inside the
+   compiled fit (`score_candidates`), and the best few start the nonlinear solver.
 
 Everything here is jit- and vmap-able over a batch of problems; padding rows (``problem.valid`` False) carry
 no weight and are left out of every quantile.
@@ -30,8 +30,8 @@ import numpy as np
 
 from lightfit.numerics import dot, positive_part, safe_normalize
 from lightfit.problem import Problem
-from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight
-from lightfit.shading import shade_ambient, shade_light
+from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight, SHLight
+from lightfit.shading import environment_basis, shade_ambient, shade_light
 
 _LIT_THRESHOLD = 0.05  # N.L below which a pixel is not used by the Lambertian solve (terminator, shadow)
 _TRIM_QUANTILE = 0.9  # residuals above this quantile are treated as highlights and dropped
@@ -169,8 +169,9 @@ def candidate_rigs(problem: Problem, template: LightRig, count: int, seed: int) 
         directions = table[picks[:, index]]
         lights.append(jax.vmap(lambda d, r, light=light: place_light(light, d, r, problem.center))(directions,
                                                                                                     distances))
-    ambient = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), template.ambient)
-    return LightRig(lights, ambient)
+    ambient, environment = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (count,) + x.shape),
+                                                  (template.ambient, template.environment))
+    return LightRig(lights, ambient, environment)
 
 
 def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.ndarray:
@@ -188,7 +189,8 @@ def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.nda
 def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_ambient: bool
                       ) -> tuple[LightRig, jnp.ndarray]:
     """Best non-negative-clamped intensities (per channel) for fixed geometry, and the resulting cost
-    ``0.5 * sum(weighted residual^2)``. Without a free ambient term the rig's ambient is held. Jit- and
+    ``0.5 * sum(weighted residual^2)``. Without a free ambient term the rig's ambient is held. A rig with an
+    SH environment gets its coefficients solved too (appended columns, signed, not clamped). Jit- and
     vmap-able."""
     basis = basis_images(problem, rig, material)  # (P, 3, K+1)
     if not fit_ambient:
@@ -198,6 +200,10 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     else:
         fixed_ambient = 0.0
         target = problem.observed
+    clamped = basis.shape[-1]  # intensity (and ambient) columns; environment columns follow, unclamped
+    if rig.environment is not None:
+        basis = jnp.concatenate([basis, problem.exposure * environment_basis(
+            problem.gbuffer, material, problem.effects, rig.environment.order)], axis=-1)
     w = problem.weights
     A = basis * w[..., None]
     b = target * w
@@ -212,14 +218,15 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     unit_gram = gram / (scale[:, :, None] * scale[:, None, :])
     ridge = 1e-6 * jnp.eye(gram.shape[-1], dtype=gram.dtype)
     solution = jnp.linalg.solve(unit_gram + ridge, (rhs / scale)[..., None])[..., 0] / scale  # (3, K[+1])
-    solution = positive_part(solution)
+    solution = jnp.concatenate([positive_part(solution[:, :clamped]), solution[:, clamped:]], axis=1)
     model = jnp.einsum("pck,ck->pc", basis, solution) + fixed_ambient
     cost = 0.5 * jnp.sum(((model - problem.observed) * w) ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     lights = [eqx.tree_at(lambda li: li.intensity, light, solution[:, index])
               for index, light in enumerate(rig.lights)]
-    ambient = AmbientLight(solution[:, -1]) if fit_ambient else rig.ambient
-    return LightRig(lights, ambient), cost
+    ambient = AmbientLight(solution[:, clamped - 1]) if fit_ambient else rig.ambient
+    environment = None if rig.environment is None else SHLight(solution[:, clamped:].T)
+    return LightRig(lights, ambient, environment), cost
 
 
 def score_candidates(problem: Problem, rigs: LightRig, materials: Material, fit_ambient: bool

@@ -12,13 +12,19 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
   a false minimum. The price is that an intensity that is truly zero (a light behind the object) sits at
   ``theta -> -inf``; its column of the Jacobian then vanishes and `lightfit.uncertainty` flags it;
 * shininess: ``n = 1 + (n0 - 1) * exp(theta)``, so ``n >= 1``;
-* optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``.
+* optional specular scale ``ks = ks0 * exp(theta)`` and albedo scale ``kd = kd0 * exp(theta)``;
+* SH environment coefficients (`lightfit.scene.SHLight`, ``(n, 3)``, signed): linear,
+  ``L = L0 + s * theta`` (coefficient-major, RGB minor) with one scale ``s = max(max |L0|, 1e-6)``: the image
+  is linear in them, so their Jacobian columns are exact basis images and they join the closed-form start.
 
 Every ``exp`` here is `lightfit.numerics.safe_exp` (flat beyond ``theta = 30``), so no solver step, however
 large, makes a value infinite.
 
 Gauge: with the albedo scale free, only albedo x intensity is identifiable, so the intensity of light 0 is
 held at its anchor value (`FreeParameters.held_intensity` says so and the report repeats it).
+Gauge: an SH environment's band 0 and the constant ambient make the same image (up to ``ka / kd`` per
+channel), so with an environment the ambient is not free (`FreeParameters` refuses both; `lightfit.fitting`
+holds the ambient and says so): the constant ambient *is* the environment's ``L[0,0]``.
 
 Re-anchoring at a solution (`Parameterization.anchored`) makes ``theta`` local coordinates there; the
 covariance of ``theta`` at 0 is then in radians (directions), relative units (intensities, n - 1) and scene
@@ -43,7 +49,9 @@ from lightfit.scene import (
     LightRig,
     Material,
     PointLight,
+    SHLight,
 )
+from lightfit.sh import COEFFICIENT_NAMES
 
 # Intensities are anchored no lower than this fraction of the brightest one of the same units
 # (see `intensity_scales`).
@@ -62,6 +70,8 @@ class FreeParameters:
         shininess: fit the Phong exponent ``n``.
         ks: fit a scale of the specular reflectance ``ks``.
         albedo_scale: fit a scale of the diffuse albedo ``kd`` (then light 0's intensity is held: the gauge).
+        environment: the SH order (0, 1 or 2) of a fitted environment (all its ``3 (order + 1)^2``
+            coefficients free), or ``None`` for none. Excludes ``ambient`` (one gauge: module docstring).
     """
 
     kinds: tuple[str, ...]
@@ -69,10 +79,22 @@ class FreeParameters:
     shininess: bool = True
     ks: bool = False
     albedo_scale: bool = False
+    environment: int | None = None
 
     def __post_init__(self):
         if self.albedo_scale and not self.kinds:
             raise InvalidSceneError("fit: albedo_scale needs at least one light to fix the gauge")
+        if self.environment is not None:
+            if self.environment not in (0, 1, 2):
+                raise InvalidSceneError(f"fit: environment order must be 0, 1 or 2, got {self.environment!r}")
+            if self.ambient:
+                raise InvalidSceneError("fit: the constant ambient is the SH environment's band 0; free one "
+                                        "of them, not both (ambient=False with an environment)")
+
+    @property
+    def environment_size(self) -> int:
+        """Number of free environment coefficients per channel (0 without an environment)."""
+        return 0 if self.environment is None else (self.environment + 1) ** 2
 
     @property
     def held_intensity(self) -> int | None:
@@ -90,6 +112,8 @@ class FreeParameters:
                 blocks.append((f"{prefix}.intensity", 3))
         if self.ambient:
             blocks.append(("ambient.intensity", 3))
+        if self.environment is not None:
+            blocks.append(("environment.coefficients", 3 * self.environment_size))
         if self.shininess:
             blocks.append(("material.shininess", 1))
         if self.ks:
@@ -126,6 +150,10 @@ class FreeParameters:
         component = {2: ("u", "v"), 3: ("r", "g", "b"), 1: ("",)}
         names = []
         for block, size in self.layout():
+            if block == "environment.coefficients":
+                names.extend(f"environment.{COEFFICIENT_NAMES[i]}.{c}" for i in range(size // 3)
+                             for c in "rgb")
+                continue
             labels = ("x", "y", "z") if block.endswith("position") else component[size]
             names.extend(f"{block}.{label}" if label else block for label in labels)
         return tuple(names)
@@ -153,6 +181,7 @@ class Parameterization(eqx.Module):
     length_scale: Float[Array, ""]
     column_scale: Float[Array, " p"]
     free: FreeParameters = eqx.field(static=True)
+    environment_scale: Float[Array, ""] | None = None
 
     @classmethod
     def anchored(cls, rig: LightRig, material: Material, free: FreeParameters,
@@ -162,6 +191,9 @@ class Parameterization(eqx.Module):
         if rig.kinds != free.kinds:
             raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, "
                                     f"the free parameters expect {free.kinds}")
+        if free.environment is not None and rig.environment_order != free.environment:
+            raise InvalidSceneError(f"fit: the free parameters expect an SH environment of order "
+                                    f"{free.environment}, the rig has {rig.environment_order}")
         light_floors, ambient_floor = intensity_scales(rig)
         lights = []
         for light, floor in zip(rig.lights, light_floors, strict=True):
@@ -177,8 +209,11 @@ class Parameterization(eqx.Module):
         bases = tuple(tangent_basis(light.direction) if isinstance(light, DirectionalLight) else None
                       for light in lights)
         dtype = material.kd.dtype
-        return cls(LightRig(lights, ambient), material, bases, jnp.asarray(length_scale, dtype),
-                   jnp.ones(free.size, dtype), free)
+        environment_scale = None
+        if rig.environment is not None:
+            environment_scale = environment_scale_of(rig.environment)
+        return cls(LightRig(lights, ambient, rig.environment), material, bases,
+                   jnp.asarray(length_scale, dtype), jnp.ones(free.size, dtype), free, environment_scale)
 
     def with_column_scale(self, column_scale: Float[Array, " p"]) -> Parameterization:
         """Rescale ``theta`` so that entry ``i`` is ``column_scale[i]`` times the local coordinate: with the
@@ -213,6 +248,11 @@ class Parameterization(eqx.Module):
         ambient = self.anchor_rig.ambient
         if self.free.ambient:
             ambient = AmbientLight(ambient.intensity * safe_exp(take(3)))
+        environment = self.anchor_rig.environment
+        if self.free.environment is not None:
+            n = self.free.environment_size
+            environment = SHLight(environment.coefficients
+                                  + self.environment_scale * take(3 * n).reshape(n, 3))
         material = self.anchor_material
         if self.free.shininess:
             n0 = material.shininess
@@ -221,10 +261,16 @@ class Parameterization(eqx.Module):
             material = eqx.tree_at(lambda m: m.ks, material, material.ks * safe_exp(take(1)[0]))
         if self.free.albedo_scale:
             material = eqx.tree_at(lambda m: m.kd, material, material.kd * safe_exp(take(1)[0]))
-        return LightRig(lights, ambient), material
+        return LightRig(lights, ambient, environment), material
 
     def zeros(self) -> Float[Array, " p"]:
         return jnp.zeros(self.free.size, self.anchor_material.kd.dtype)
+
+
+def environment_scale_of(environment: SHLight) -> Float[Array, ""]:
+    """The environment's parameter scale ``max(max |L0|, 1e-6)``: the coefficient change of a unit step of
+    its (linear) parameters at the anchor. Jit-able."""
+    return jnp.maximum(jnp.max(jnp.abs(environment.coefficients)), 1e-6)
 
 
 def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
@@ -274,6 +320,9 @@ def natural_units(rig: LightRig, material: Material, free: FreeParameters, lengt
             add(light.intensity, light_scales[index])
     if free.ambient:
         add(rig.ambient.intensity, ambient_scale)
+    if free.environment is not None:
+        coefficients = rig.environment.coefficients
+        add(coefficients, jnp.broadcast_to(environment_scale_of(rig.environment), coefficients.shape))
     if free.shininess:
         add(material.shininess, material.shininess - 1.0)
     for enabled in (free.ks, free.albedo_scale):

@@ -43,7 +43,7 @@ from lightfit.numerics import clipped_normal_mean, safe_divide
 from lightfit.raster import GBuffer, rasterize
 from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
-from lightfit.shading import shade, shade_ambient, shade_light
+from lightfit.shading import environment_basis, shade, shade_ambient, shade_light
 
 # The smallest pixel bucket; above it, four buckets per octave (1, 1.25, 1.5, 1.75 times a power of two).
 MIN_PIXEL_BUCKET = 1024
@@ -310,6 +310,35 @@ def _diagonal_derivative(fn, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return jax.jvp(fn, (x,), (jnp.ones_like(x),))
 
 
+def _material_entries(free) -> tuple[int, ...]:
+    """Entries of ``theta`` that belong to the material's free parts."""
+    return tuple(i for block, where in free.block_slices().items() if block.startswith("material.")
+                 for i in range(where.start, where.stop))
+
+
+def _add_environment(theta, param, gbuffer, effects, model, jacobian):
+    """The SH environment's image and Jacobian columns (`residuals_and_jacobian`): the image is
+    ``sum_i B_i L_i`` with `environment_basis` images ``B`` (``(P, 3, n)``), so the coefficient columns are
+    ``B`` times ``dL/dtheta`` (closed form), and forward mode runs only over the material's free entries."""
+    rig, material = param.unpack(theta)
+    order = effects.environment
+    basis = environment_basis(gbuffer, material, effects, order)  # (P, 3, n)
+    coefficients = rig.environment.coefficients  # (n, 3)
+    model = model + jnp.einsum("pci,ic->pc", basis, coefficients)
+    d_coefficients = jax.jacfwd(lambda t: param.unpack(t)[0].environment.coefficients)(theta)  # (n, 3, p)
+    jacobian = jacobian + jnp.einsum("pci,icq->pcq", basis, d_coefficients)
+    entries = _material_entries(param.free)
+    if entries:
+        def image(t):
+            mat = param.unpack(t)[1]
+            return jnp.einsum("pci,ic->pc", environment_basis(gbuffer, mat, effects, order), coefficients)
+
+        tangents = jnp.eye(theta.shape[0], dtype=theta.dtype)[np.asarray(entries)]
+        image_jacobian = jax.vmap(lambda v: jax.jvp(image, (theta,), (v,))[1], out_axes=-1)(tangents)
+        jacobian = jacobian.at[..., np.asarray(entries)].add(image_jacobian)
+    return model, jacobian
+
+
 def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: str | None = None,
                            robust_scale: float = 3.0) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Whitened residuals ``(3 P,)`` and their Jacobian ``(3 P, p)`` at ``theta``, using the model's
@@ -359,6 +388,8 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
         ambient_image = shade_ambient(gbuffer, AmbientLight(jnp.ones(3, theta.dtype)), material, effects)
         model = model + rig.ambient.intensity * ambient_image
         jacobian = jacobian + ambient_image[..., None] * jax.jacfwd(intensity_of(None))(theta)
+    if effects.environment is not None:
+        model, jacobian = _add_environment(theta, param, gbuffer, effects, model, jacobian)
     model = problem.exposure * model
     jacobian = problem.exposure * jacobian
     if problem.noise_known:
