@@ -371,7 +371,7 @@ def capture_settings(capture, kinds=None) -> dict:
     return dict(kinds=kinds, initial_rig=capture.initial_rig if same_rig else None, ambient=capture.ambient,
                 fit_shininess=capture.fit_shininess, fit_ks=capture.fit_ks,
                 fit_albedo_scale=capture.fit_albedo_scale, shading=capture.shading,
-                specular_model=capture.specular_model)
+                specular_model=capture.specular_model, environment=capture.environment)
 
 
 def capture_templates(capture, kinds=None) -> tuple | None:

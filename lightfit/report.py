@@ -159,6 +159,8 @@ def fit_report(result: FitResult, *, truth: LightRig | None = None, truth_materi
     if truth is not None:
         lines.append("        vs truth: intensity error "
                      + _relative_errors(result.rig.ambient.intensity, truth.ambient.intensity))
+    if result.rig.environment is not None:
+        lines.extend(_environment_lines(result, truth))
     lines.append("[[Material]]")
     material = result.material
     if "material.shininess" in result.names:
@@ -237,6 +239,56 @@ def _correlation_lines(result: FitResult, threshold: float, limit: int) -> list[
 
 
 # ------------------------------------------------------------------------------------------------- JSON
+
+
+ENVIRONMENT_CONVENTION = (
+    "radiance L(w) = sum_i c_i Y_i(w), w the unit world-space direction toward the light; real "
+    "orthonormal SH without the Condon-Shortley phase, i = l(l+1)+m; irradiance E(N) = sum_i A_l c_i Y_i(N), "
+    "A = (pi, 2pi/3, pi/4). arcore_27: ARCore's getEnvironmentalHdrAmbientSphericalHarmonics layout "
+    "(9 x RGB interleaved, Condon-Shortley signs, unconvolved radiance, the capture's world frame taken as "
+    "ARCore's, zero-padded to order 2)")
+
+
+def _environment_lines(result: FitResult, truth: LightRig | None) -> list[str]:
+    """The SH environment's coefficients with standard errors (and their errors against the truth)."""
+    from lightfit.sh import COEFFICIENT_NAMES
+
+    environment = result.rig.environment
+    lines = [f"    environment: SH order {environment.order}, radiance coefficients (real orthonormal basis, "
+             "world frame; lightfit.sh)"]
+    true = None if truth is None or truth.environment is None else np.asarray(truth.environment.coefficients)
+    for index in range(environment.coefficients.shape[0]):
+        name = f"environment.{COEFFICIENT_NAMES[index]}"
+        if f"{name}.r" in result.names:
+            parts = ", ".join(_entry(result, f"{name}.{c}") for c in "rgb")
+        else:
+            parts = f"{_vector(environment.coefficients[index])} (held)"
+        line = f"        {COEFFICIENT_NAMES[index]:<7} = {parts}"
+        if true is not None and index < true.shape[0]:
+            error = np.asarray(environment.coefficients[index], np.float64) - true[index]
+            line += f"   (vs truth {_vector(error, 3)})"
+        lines.append(line)
+    return lines
+
+
+def environment_json(result: FitResult) -> dict | None:
+    """The fitted environment for people and tools: order, ``coefficients`` ``(n, 3)`` and
+    ``coefficients_std`` (``None`` entries where not constrained), the ARCore 27-float layout and the
+    convention in words; ``None`` without an environment."""
+    from lightfit import sh
+
+    environment = result.rig.environment
+    if environment is None:
+        return None
+    coefficients = np.asarray(environment.coefficients, np.float64)
+    std = []
+    for index in range(coefficients.shape[0]):
+        _, row = _values_and_std(result, f"environment.{sh.COEFFICIENT_NAMES[index]}", "rgb")
+        std.append(row)
+    return {"order": int(environment.order), "coefficients": coefficients.tolist(),
+            "coefficients_std": std, "names": list(sh.COEFFICIENT_NAMES[:coefficients.shape[0]]),
+            "arcore_27": sh.to_arcore(coefficients).tolist(),
+            "convention": ENVIRONMENT_CONVENTION}
 
 
 def _finite_or_none(x: float):
@@ -326,6 +378,7 @@ def result_to_json(result: FitResult, *, extra: dict | None = None) -> dict:
                      "fitted": [name.split(".", 1)[1] for name in result.names
                                 if name.startswith("material.")]},
         "rig": rig_to_json(result.rig),
+        "environment": environment_json(result),
         "direction_std_deg": [None if s is None else float(s) for s in result.direction_std_deg],
         "statistics": {"chi2": _finite_or_none(result.chi2),
                        "reduced_chi2": _finite_or_none(result.reduced_chi2), "ndata": result.ndata,

@@ -38,6 +38,9 @@ _BAD_REDUCED_CHI2 = 2.0
 # A light is "not detected" when switching it off raises chi-square by less than this: the 99.9% point of
 # chi-square with 6 degrees of freedom (its 3 intensities and up to 3 geometry parameters vanish with it).
 _UNDETECTED_DELTA_CHI2 = 22.46
+# An SH band whose largest standard error exceeds this fraction of the environment's band-0 coefficient (same
+# channel) is "weakly constrained": the visible normals see too little of the sphere to pin it.
+_LOOSE_BAND = 0.25
 # A point or area light whose distance from the object has a relative standard error above this "acts as a
 # directional light": its distance is not constrained.
 _LOOSE_DISTANCE = 0.5
@@ -152,6 +155,8 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                              "constrained, not the split")
                 explained.update(name for name in names
                                  if name.startswith((f"lights[{i}].", f"lights[{j}].")))
+    if free.environment is not None:
+        flags.extend(_environment_flags(names, values, std, constrained, free, explained))
     if free.shininess:
         k = names.index("material.shininess")
         relative = std[k] / max(values[k], 1e-12)
@@ -175,6 +180,33 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
                      "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
     return tuple(flags)
+
+
+def _environment_flags(names, values, std, constrained, free: FreeParameters, explained: set) -> list[str]:
+    """Per SH band above 0: not constrained (it loads on the null space) or weakly constrained (standard
+    error above `_LOOSE_BAND` of the band-0 coefficient), in words; marks the band's names explained."""
+    flags = []
+    prefix = "environment."
+    base = {c: names.index(f"{prefix}L[0,0].{c}") for c in "rgb"}
+    reference = max(max(abs(values[k]) for k in base.values()), 1e-12)
+    for band in range(1, free.environment + 1):
+        entries = [names.index(f"{prefix}L[{band},{m}].{c}") for m in range(-band, band + 1) for c in "rgb"]
+        loose = [names[k] for k in entries if not constrained[k]]
+        worst = max(float(std[k]) for k in entries)
+        if loose:
+            flags.append(f"environment band {band} is not constrained by the data ({', '.join(loose)}): "
+                         "the visible normals (and mirror directions) do not cover enough of the sphere to "
+                         "separate its coefficients (one view of a convex object sees about half of it); add "
+                         "views from other sides or fit a lower order")
+        elif worst > _LOOSE_BAND * reference:
+            flags.append(f"environment band {band} is weakly constrained: its largest standard error "
+                         f"({worst:.3g}) is {worst / reference:.2f} of the band-0 coefficient; the visible "
+                         "normals cover too little of the sphere (add views from other sides or fit a lower "
+                         "order)")
+        else:
+            continue
+        explained.update(names[k] for k in entries)
+    return flags
 
 
 def _finite_tree(tree):

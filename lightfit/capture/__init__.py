@@ -33,6 +33,7 @@ Modules (small, one seam each; every public name is re-exported here):
 ``meshes``     meshes through trimesh
 ``reader``     `read_capture`
 ``writer``     `write_capture`, `check_destination`
+``environment`` SH environment export (JSON + ARCore layout, lat-long PNG and EXR/TIFF), lat-long reading
 
 ``types``, ``nodes``, ``serialize``, ``atomic`` and ``truth`` import neither OpenCV nor trimesh, so
 ``lightfit.report`` can build JSON without them; the names of ``images``, ``meshes``, ``reader`` and
@@ -50,6 +51,8 @@ from lightfit.capture.serialize import (
     camera_to_json,
     camera_to_opengl,
     dumps_json,
+    environment_from_json,
+    environment_to_json,
     light_from_json,
     light_to_json,
     material_from_json,
@@ -71,6 +74,7 @@ from lightfit.capture.types import (
 )
 
 if TYPE_CHECKING:
+    from lightfit.capture.environment import read_latlong, write_environment
     from lightfit.capture.images import (
         encode_image,
         float_image_suffix,
@@ -91,6 +95,7 @@ _LAZY = {
     "load_mesh": "meshes",
     "MIN_SIGNAL_PIXELS": "reader", "read_capture": "reader", "require_signal": "reader",
     "check_destination": "writer", "write_capture": "writer",
+    "read_latlong": "environment", "write_environment": "environment",
 }
 
 
@@ -108,10 +113,12 @@ __all__ = [
     "FORMAT_VERSION", "MIN_SIGNAL_PIXELS", "SCENE_FILE", "TRUTH_FILE",
     "Capture", "CaptureError", "LightSpec", "Truth", "View",
     "atomic_folder", "atomic_path", "replace_folder", "write_bytes", "write_text",
-    "camera_from_json", "camera_to_json", "camera_to_opengl", "dumps_json", "light_from_json",
+    "camera_from_json", "camera_to_json", "camera_to_opengl", "dumps_json", "environment_from_json",
+    "environment_to_json", "light_from_json",
     "light_to_json",
     "material_from_json", "material_to_json", "rig_from_json", "rig_to_json", "write_json",
     "read_truth", "read_truth_if_present", "truth_to_json", "write_truth",
     "encode_image", "float_image_suffix", "is_jpeg", "read_image", "read_mask", "write_image", "write_mask",
     "load_mesh", "read_capture", "require_signal", "check_destination", "write_capture",
+    "read_latlong", "write_environment",
 ]

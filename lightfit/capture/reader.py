@@ -12,7 +12,12 @@ import numpy as np
 from lightfit.capture.images import decode_image, read_image, read_mask
 from lightfit.capture.meshes import load_mesh, sees_mesh
 from lightfit.capture.nodes import Node, load_json, resolve_inside, show
-from lightfit.capture.serialize import camera_from_node, light_from_node, material_from_node
+from lightfit.capture.serialize import (
+    camera_from_node,
+    environment_from_node,
+    light_from_node,
+    material_from_node,
+)
 from lightfit.capture.types import (
     BIT_DEPTHS,
     COLOR_SPACES,
@@ -26,7 +31,7 @@ from lightfit.capture.types import (
     LightSpec,
     View,
 )
-from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera
+from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera, SHLight
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 
 _SCENE_KEYS = ("format_version", "name", "description", "mesh", "texture", "material", "rig", "fit",
@@ -36,8 +41,24 @@ MIN_SIGNAL_PIXELS = 16  # a photo needs this many usable pixels above the noise 
 _DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
+def _read_environment_spec(node: Node) -> tuple[int | None, SHLight | None]:
+    """``rig.environment``: absent or ``false`` (none), or ``{"order": 0|1|2, "init": {"coefficients":
+    [[r, g, b], ...]}}`` (``init`` optional; its ``(order + 1)^2`` rows in `lightfit.sh`'s basis)."""
+    env = node.get("environment")
+    if env is None or env.value is False:
+        return None, None
+    if not isinstance(env.value, dict):
+        raise env.expected('false or an object {"order": 0|1|2, "init": {"coefficients": [...]}}')
+    env.check_keys(("order", "init"))
+    order = env["order"].integer(minimum=0)
+    if order not in (0, 1, 2):
+        raise env["order"].expected("an SH order 0, 1 or 2")
+    init = environment_from_node(env["init"], order) if env.has("init") else None
+    return order, init
+
+
 def _read_rig_spec(node: Node) -> tuple[tuple[LightSpec, ...], bool, AmbientLight | None]:
-    node.check_keys(("ambient", "lights"))
+    node.check_keys(("ambient", "lights", "environment"))
     ambient, initial_ambient = True, None
     if node.has("ambient"):
         ambient_node = node["ambient"]
@@ -67,8 +88,8 @@ def _read_rig_spec(node: Node) -> tuple[tuple[LightSpec, ...], bool, AmbientLigh
             if kind == "area":
                 samples = init.samples_per_side
         specs.append(LightSpec(kind, init, samples or DEFAULT_AREA_SAMPLES))
-    if not specs and not ambient:
-        raise node.error("the rig has no lights and no ambient term: nothing to fit")
+    if not specs and not ambient and _read_environment_spec(node)[0] is None:
+        raise node.error("the rig has no lights, no ambient term and no environment: nothing to fit")
     return tuple(specs), ambient, initial_ambient
 
 
@@ -247,6 +268,7 @@ def read_capture(path: str | os.PathLike) -> Capture:
 
     material = material_from_node(top["material"])
     rig_spec, ambient, initial_ambient = _read_rig_spec(top["rig"])
+    environment, initial_environment = _read_environment_spec(top["rig"])
     fit = {"shininess": True, "ks": False, "albedo_scale": False}
     if top.has("fit"):
         fit_node = top["fit"]
@@ -275,4 +297,5 @@ def read_capture(path: str | os.PathLike) -> Capture:
     return Capture(root=root, mesh=mesh, material=material, rig_spec=rig_spec, ambient=ambient,
                    initial_ambient=initial_ambient, fit_shininess=fit["shininess"], fit_ks=fit["ks"],
                    fit_albedo_scale=fit["albedo_scale"], shading=shading, specular_model=specular_model,
-                   sensor=sensor, noise=noise, views=tuple(views), name=name)
+                   sensor=sensor, noise=noise, views=tuple(views), name=name, environment=environment,
+                   initial_environment=initial_environment)

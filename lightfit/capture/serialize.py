@@ -25,6 +25,7 @@ from lightfit.scene import (
     LightRig,
     Material,
     PointLight,
+    SHLight,
 )
 from lightfit.sensor import NoiseModel
 
@@ -111,14 +112,52 @@ def light_from_json(data: dict, *, kind: str | None = None, file: str = "<json>"
     return light_from_node(Node(data, path, file), kind)
 
 
+def environment_to_json(environment: SHLight) -> dict:
+    """``{"order": k, "coefficients": [[r, g, b], ...]}``: ``(k + 1)^2`` rows of radiance coefficients in the
+    real orthonormal SH basis of `lightfit.sh` (no Condon-Shortley phase, index ``l (l + 1) + m``, world
+    frame, directions toward the light)."""
+    return {"order": int(environment.order), "coefficients": floats(environment.coefficients)}
+
+
+def environment_from_node(node: Node, order: int | None = None) -> SHLight:
+    """An `SHLight` from ``{"order": k, "coefficients": [[r, g, b], ...]}`` (``order`` may be omitted, then
+    the row count says it; ``order`` as an argument is what the rig expects)."""
+    node.check_keys(("order", "coefficients"))
+    if node.has("order"):
+        given = node["order"].integer(minimum=0)
+        if given not in (0, 1, 2):
+            raise node["order"].expected("an SH order 0, 1 or 2")
+        if order is not None and given != order:
+            raise node["order"].error(f"the rig's environment has order {order}, this says {given}")
+        order = given
+    coefficients_node = node["coefficients"]
+    rows = len(coefficients_node.value) if isinstance(coefficients_node.value, list) else None
+    if order is None:
+        if rows not in (1, 4, 9):
+            raise coefficients_node.expected("1, 4 or 9 rows [r, g, b] (SH order 0, 1 or 2)")
+        order = {1: 0, 4: 1, 9: 2}[rows]
+    count = (order + 1) ** 2
+    return SHLight(coefficients_node.array((count, 3)))
+
+
+def environment_from_json(data: dict, *, order: int | None = None, file: str = "<json>",
+                          path: str = "environment") -> SHLight:
+    """The inverse of `environment_to_json`; raises `CaptureError` naming ``file`` and the JSON path."""
+    return environment_from_node(Node(data, path, file), order)
+
+
 def rig_to_json(rig: LightRig) -> dict:
-    """``{"ambient": {"intensity": [r, g, b]}, "lights": [light_to_json(light), ...]}``."""
-    return {"ambient": {"intensity": floats(rig.ambient.intensity)},
-            "lights": [light_to_json(light) for light in rig.lights]}
+    """``{"ambient": {"intensity": [r, g, b]}, "lights": [light_to_json(light), ...]}``, plus
+    ``"environment": environment_to_json(...)`` when the rig has one."""
+    out = {"ambient": {"intensity": floats(rig.ambient.intensity)},
+           "lights": [light_to_json(light) for light in rig.lights]}
+    if rig.environment is not None:
+        out["environment"] = environment_to_json(rig.environment)
+    return out
 
 
 def rig_from_node(node: Node) -> LightRig:
-    node.check_keys(("ambient", "lights"))
+    node.check_keys(("ambient", "lights", "environment"))
     ambient = None
     if node.has("ambient"):
         ambient = light_from_node(node["ambient"], "ambient")
@@ -129,7 +168,8 @@ def rig_from_node(node: Node) -> LightRig:
         if isinstance(light, AmbientLight):
             raise item["kind"].error("an ambient light belongs in rig.ambient, not in rig.lights")
         lights.append(light)
-    return LightRig(lights, ambient)
+    environment = environment_from_node(node["environment"]) if node.has("environment") else None
+    return LightRig(lights, ambient, environment)
 
 
 def rig_from_json(data: dict, *, file: str = "<json>", path: str = "rig") -> LightRig:

@@ -19,6 +19,7 @@ from lightfit.scene import (
     Material,
     Mesh,
     Scene,
+    SHLight,
 )
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 
@@ -112,6 +113,9 @@ class Capture:
             ``read_sigma``).
         views: the photographs, in ``scene.json`` order.
         name: an optional scene name.
+        environment: the SH order (0, 1, 2) of an environment to fit (``rig.environment.order``), or
+            ``None``. With one, the constant ambient is not fitted (it is the environment's band 0).
+        initial_environment: its initial coefficients, or ``None``.
     """
 
     root: Path
@@ -129,6 +133,8 @@ class Capture:
     shading: str = "pixel"
     specular_model: str = "phong"
     name: str | None = None
+    environment: int | None = None
+    initial_environment: SHLight | None = None
 
     @property
     def rig_kinds(self) -> tuple[str, ...]:
@@ -140,7 +146,10 @@ class Capture:
         """The initial guess as a rig when *every* light has one (ambient defaults to zero), else ``None``."""
         if any(spec.init is None for spec in self.rig_spec):
             return None
-        return LightRig([spec.init for spec in self.rig_spec], self.initial_ambient)
+        environment = self.initial_environment
+        if environment is None and self.environment is not None:
+            environment = SHLight.zeros(self.environment)
+        return LightRig([spec.init for spec in self.rig_spec], self.initial_ambient, environment)
 
     @property
     def cameras(self) -> tuple[Camera, ...]:
@@ -161,9 +170,13 @@ class Capture:
         """
         ka = np.asarray(self.material.ka)
         ks = np.asarray(self.material.ks)
-        return Effects(light_kinds=self.rig_kinds, ambient=bool(self.ambient and np.any(ka > 0)),
+        ambient = bool(self.ambient and np.any(ka > 0))
+        if self.environment is not None:  # the ambient is held (gauge): traced only when it is not zero
+            initial = self.initial_ambient
+            ambient = bool(initial is not None and np.any(ka * np.asarray(initial.intensity) != 0))
+        return Effects(light_kinds=self.rig_kinds, ambient=ambient,
                        specular=bool(self.fit_ks or np.any(ks > 0)), specular_model=self.specular_model,
-                       shading=self.shading, albedo=self.mesh.albedo_source)
+                       shading=self.shading, albedo=self.mesh.albedo_source, environment=self.environment)
 
     def linear_pixels(self, view: View | int) -> np.ndarray:
         """A view's pixels as linear sensor values ``(H, W, 3)`` float32: sRGB decoded when the file is sRGB.

@@ -38,7 +38,8 @@ from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera, LightRig, Material
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np
 
 
-def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None) -> dict:
+def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None,
+                   environment: int | None = None, initial_environment=None) -> dict:
     lights = []
     for spec in specs:
         entry: dict[str, Any] = {"kind": spec.kind}
@@ -54,7 +55,12 @@ def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: A
     ambient_json: Any = bool(ambient)
     if ambient and initial_ambient is not None:
         ambient_json = {"init": {"intensity": floats(initial_ambient.intensity)}}
-    return {"ambient": ambient_json, "lights": lights}
+    out = {"ambient": ambient_json, "lights": lights}
+    if environment is not None:
+        out["environment"] = {"order": int(environment)}
+        if initial_environment is not None:
+            out["environment"]["init"] = {"coefficients": floats(initial_environment.coefficients)}
+    return out
 
 
 def _rig_specs(rig_kinds, initial_rig: LightRig | None, rig_spec, area_samples: int) -> tuple[LightSpec, ...]:
@@ -112,7 +118,8 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                   fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
                   cameras_format: str = "scene", mesh_file: str = "mesh.ply", name: str | None = None,
                   truth: Truth | None = None, float_suffix: str | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, environment: int | None = None,
+                  initial_environment=None) -> Path:
     """Write a capture folder (format_version 1); the whole folder appears at once (written to a temporary
     sibling folder, then renamed).
 
@@ -147,6 +154,9 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         truth: optional `Truth`, written as ``truth.json``.
         float_suffix: suffix of float images (default `float_image_suffix`).
         overwrite: replace an existing capture folder.
+        environment: SH order (0, 1, 2) of an environment to fit (``rig.environment``; default
+            ``initial_rig``'s, if it has one), or ``None``.
+        initial_environment: its initial `lightfit.scene.SHLight` (default ``initial_rig``'s).
 
     Returns:
         The folder's path.
@@ -155,8 +165,17 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
     specs = _rig_specs(rig_kinds, initial_rig, rig_spec, area_samples)
     if initial_ambient is None and initial_rig is not None:
         initial_ambient = initial_rig.ambient
-    if not specs and not ambient:
-        raise CaptureError("write_capture: the rig has no lights and no ambient term: nothing to fit")
+    if initial_rig is not None and initial_rig.environment is not None:
+        environment = initial_rig.environment_order if environment is None else environment
+        initial_environment = initial_rig.environment if initial_environment is None else initial_environment
+    if environment is not None and environment not in (0, 1, 2):
+        raise CaptureError(f"write_capture: environment must be an SH order 0, 1 or 2, got {environment!r}")
+    if initial_environment is not None and initial_environment.order != environment:
+        raise CaptureError(f"write_capture: initial_environment has order {initial_environment.order}, "
+                           f"environment is {environment}")
+    if not specs and not ambient and environment is None:
+        raise CaptureError("write_capture: the rig has no lights, no ambient term and no environment: "
+                           "nothing to fit")
     sensor = Sensor(exposure=1.0, srgb=True) if sensor is None else sensor
     noise = NoiseModel(bit_depth=8, srgb=sensor.srgb) if noise is None else noise
     if noise.srgb != sensor.srgb:
@@ -184,7 +203,8 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
     with atomic_folder(root) as staging:
         _write_capture_files(staging, mesh=mesh, material=material, cameras=cameras, images=images,
                              masks=masks,
-                             rig=_rig_spec_json(specs, ambient, initial_ambient), sensor=sensor,
+                             rig=_rig_spec_json(specs, ambient, initial_ambient, environment,
+                                                initial_environment), sensor=sensor,
                              noise=noise, texture=texture,
                              fit={"shininess": bool(fit_shininess), "ks": bool(fit_ks),
                                   "albedo_scale": bool(fit_albedo_scale)},

@@ -9,6 +9,9 @@ image, ``OUT/<capture>/<image name>/``):
 ``report.txt``    `lightfit.fit_report` (errors against ``truth.json`` when the capture has one)
 ``fit.png``       per view: observed | fitted | residual heat map (whitened by the noise model)
 ``convergence.png`` the cost after each solver step, log scale
+``environment.json``, ``environment.png``, ``environment.exr`` (or ``.tiff``)  with ``--export-env`` and an
+                  SH environment in the rig: coefficients, ARCore's 27-float layout, lat-long images
+                  (`lightfit.capture.environment`)
 
 A capture's folder is assembled in a hidden temporary sibling and renamed into place when complete, and
 every file is itself written to a temporary name and renamed, so an interrupted run never leaves a partial
@@ -82,6 +85,7 @@ class FitSettings:
     robust: str | None = None
     pixel_fraction: float = 1.0
     seed: int = 0
+    export_env: bool = False
 
     @classmethod
     def from_args(cls, args, out: Path) -> FitSettings:
@@ -93,7 +97,8 @@ class FitSettings:
                    linear_solver=getattr(args, "linear_solver", "cholesky"),
                    max_steps=getattr(args, "max_steps", 100), starts=getattr(args, "starts", 4),
                    robust=None if robust == "none" else robust,
-                   pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0))
+                   pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0),
+                   export_env=getattr(args, "export_env", False))
 
     def options(self):
         from lightfit import FitOptions
@@ -200,6 +205,14 @@ def write_result_folder(folder: Path, capture, result, views, extra: dict, repor
     return data
 
 
+def export_environment(folder: Path, result) -> None:
+    """``--export-env``: the fitted SH environment's files (`lightfit.capture.write_environment`)."""
+    from lightfit.capture import write_environment
+    from lightfit.report import environment_json
+
+    write_environment(folder, result.rig.environment, std=environment_json(result)["coefficients_std"])
+
+
 @dataclasses.dataclass
 class Prefit:
     """A capture already read and fitted as part of a ``--batch`` solve (the result, or the setup error)."""
@@ -269,6 +282,8 @@ def fit_capture(path: Path, name: str, settings: FitSettings, console: Console,
             report = report_text(result, path, view, truth)
             title = name if view is None else f"{name} / {view.name}"
             views = capture.views if view is None else [view]
+            if settings.export_env and result.rig.environment is not None:
+                export_environment(folder, result)
             data = write_result_folder(folder, capture, result, views, extra, report, title, settings.plots,
                                         start, console)
             records.append((view, result, data, report))
@@ -392,6 +407,10 @@ def add_parser(commands) -> None:
     fit.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
                      help=f"write {FIT_FIGURE} and {CONVERGENCE_FIGURE} (default: yes)")
     fit.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    fit.add_argument("--export-env", action="store_true",
+                     help="when the rig has an SH environment, also write environment.json (coefficients, "
+                          "ARCore's 27-float layout), environment.png (lat-long, for viewing) and "
+                          "environment.exr/.tiff (float lat-long radiance)")
     add_solver_options(fit)
     add_common_options(fit)
     fit.set_defaults(run=run)
