@@ -103,6 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--transforms", action="store_true", help="cameras in a NeRF-style transforms.json")
     make.add_argument("--photometric-stereo", type=_positive_int, default=None, metavar="N",
                       help="N folders OUT/light_00.. with one fixed camera and one directional light each")
+    make.add_argument("--environment", type=int, choices=(0, 1, 2), default=None, metavar="ORDER",
+                      help="also light the object by an SH environment of this order (0, 1, 2): a seeded "
+                           "procedural sky unless --environment-image is given; replaces the ambient")
+    make.add_argument("--environment-image", type=Path, default=None, metavar="PATH",
+                      help="lat-long HDR panorama (float EXR/TIFF; row 0 up, center toward -z) projected "
+                           "onto SH of --environment's order (default 2)")
+    make.add_argument("--environment-strength", type=_nonnegative_float, default=0.5,
+                      help="the environment's mean irradiance relative to a strength-1 light (default 0.5)")
     make.add_argument("--overwrite", action="store_true", help="replace an existing capture folder")
 
     suite = commands.add_parser("suite", help="write the fixed, named suite of captures")
@@ -143,7 +151,11 @@ def _make_spec(args):
         size=args.size, noise=args.noise, bit_depth=bit_depth, srgb=not args.linear, exposure=args.exposure,
         peak=None if args.clip_fraction is not None else args.peak, clip_fraction=args.clip_fraction,
         shading=args.shading, specular_model=args.specular_model, seed=args.seed, masks=args.masks,
-        cameras_format="transforms" if args.transforms else "scene")
+        cameras_format="transforms" if args.transforms else "scene",
+        environment=(2 if args.environment is None and args.environment_image is not None
+                     else args.environment),
+        environment_image=None if args.environment_image is None else str(args.environment_image),
+        environment_strength=args.environment_strength)
 
 
 def _describe(folder: Path) -> str:

@@ -18,7 +18,16 @@ from collections.abc import Sequence
 import equinox as eqx
 import numpy as np
 
-from lightfit.scene import AmbientLight, AreaLight, Camera, DirectionalLight, LightRig, Material, PointLight
+from lightfit.scene import (
+    AmbientLight,
+    AreaLight,
+    Camera,
+    DirectionalLight,
+    LightRig,
+    Material,
+    PointLight,
+    SHLight,
+)
 
 #: Default viewing direction: from the object toward the camera, front, a little right and above.
 DEFAULT_VIEW = (0.3, 0.35, 1.0)
@@ -181,10 +190,12 @@ def random_material(rng: np.random.Generator, *, ks: float | None = None, shinin
 
 
 def scale_rig(rig: LightRig, factor: float) -> LightRig:
-    """Every intensity (ambient included) times ``factor``: the image scales by the same factor."""
+    """Every intensity (ambient and SH environment included) times ``factor``: the image scales by the same
+    factor."""
     lights = [eqx.tree_at(lambda light: light.intensity, light, light.intensity * factor)
               for light in rig.lights]
-    return LightRig(lights, AmbientLight(intensity=rig.ambient.intensity * factor))
+    environment = None if rig.environment is None else SHLight(rig.environment.coefficients * factor)
+    return LightRig(lights, AmbientLight(intensity=rig.ambient.intensity * factor), environment)
 
 
 def photometric_stereo_lights(n: int, *, toward: Sequence[float], polar_degrees: float = 35.0) -> list[

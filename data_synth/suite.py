@@ -92,6 +92,13 @@ class CaptureSpec:
         cameras_format: ``"scene"`` or ``"transforms"`` (NeRF-style transforms.json).
         description: one line for listings.
         expect: notes for tests and benchmarks (written to truth.json), e.g. ``"shininess unidentifiable"``.
+        environment: SH order (0, 1, 2) of an environment lighting the object besides ``lights``, or
+            ``None``. Its source: ``environment_coefficients`` (``(n, 3)`` rows, as given), else
+            ``environment_image`` (a lat-long HDR panorama projected onto SH, `data_synth.environments`),
+            else a seeded procedural sky. With an environment the constant ambient is 0 (it is the
+            environment's band 0) and the capture asks to fit the environment.
+        environment_strength: the environment's mean irradiance relative to a strength-1 light (image and
+            sky sources; explicit coefficients are used as given, up to the brightness normalization).
     """
 
     name: str
@@ -119,8 +126,19 @@ class CaptureSpec:
     cameras_format: str = "scene"
     description: str = ""
     expect: str = ""
+    environment: int | None = None
+    environment_coefficients: tuple | None = None
+    environment_image: str | None = None
+    environment_strength: float = 0.5
 
     def __post_init__(self):
+        if self.environment is not None and self.environment not in (0, 1, 2):
+            raise ValueError(f"spec {self.name}: environment must be an SH order 0, 1 or 2, got "
+                             f"{self.environment!r}")
+        if self.environment is None and (self.environment_coefficients is not None
+                                         or self.environment_image is not None):
+            raise ValueError(f"spec {self.name}: environment coefficients or image given without an "
+                             "environment order")
         if self.scene not in SCENES:
             raise ValueError(
                 f"spec {self.name}: unknown scene {self.scene!r}; expected one of {', '.join(SCENES)}")
@@ -156,6 +174,27 @@ def rig_for(spec: CaptureSpec, rng: np.random.Generator, *, toward: np.ndarray, 
     return LightRig(lights, AmbientLight(intensity=ambient * tint(rng)))
 
 
+def environment_for(spec: CaptureSpec, rng: np.random.Generator):
+    """The spec's SH environment (`CaptureSpec.environment`), or ``None``."""
+    from data_synth import environments
+
+    if spec.environment is None:
+        return None
+    order = spec.environment
+    if spec.environment_coefficients is not None:
+        environment = environments.from_coefficients(spec.environment_coefficients)
+        if environment.order != order:
+            raise ValueError(f"spec {spec.name}: environment_coefficients have order {environment.order}, "
+                             f"environment is {order}")
+        return environment
+    if spec.environment_image is not None:
+        from lightfit.capture import read_latlong
+
+        environment = environments.from_latlong(read_latlong(spec.environment_image), order)
+        return environments.scaled_environment(environment, spec.environment_strength)
+    return environments.random_environment(rng, order, strength=spec.environment_strength)
+
+
 def material_for(spec: CaptureSpec, rng: np.random.Generator) -> Material:
     return random_material(rng, ks=spec.ks, shininess=spec.shininess)
 
@@ -167,6 +206,9 @@ def build(spec: CaptureSpec) -> Synthesized:
     rig_rng, material_rng, noise_rng = (np.random.default_rng(s) for s in streams)
     cameras = cameras_for(spec, geometry.radius)
     rig = rig_for(spec, rig_rng, toward=view_direction(cameras[0]), radius=geometry.radius)
+    environment = environment_for(spec, np.random.default_rng(np.random.SeedSequence(spec.seed).spawn(4)[3]))
+    if environment is not None:  # the constant ambient is the environment's band 0: one gauge
+        rig = LightRig(rig.lights, AmbientLight(0.0), environment)
     material = material_for(spec, material_rng)
     noise = noise_model(spec.noise, bit_depth=spec.bit_depth, srgb=spec.srgb)
     extra = {"spec": spec.name, "tier": spec.tier, "noise_level": spec.noise}

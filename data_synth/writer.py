@@ -183,14 +183,16 @@ def write_synthesized(synth: Synthesized, out: str | Path, *, name: str | None =
                       overwrite: bool = False) -> Path:
     """Write ``synth`` as a capture folder with its ``truth.json``.
 
-    The rig to fit has the true rig's kinds and an ambient term, without initial guesses (the fit must find
-    them). ``masks=True`` also writes the coverage masks. The noise calibration is recorded in ``scene.json``.
+    The rig to fit has the true rig's kinds and an ambient term (or, when the true rig has an SH environment,
+    an environment of its order instead), without initial guesses (the fit must find them). ``masks=True``
+    also writes the coverage masks. The noise calibration is recorded in ``scene.json``.
     """
     rig_spec = [LightSpec(light.kind, None, getattr(light, "samples_per_side", 4))
                 for light in synth.rig.lights]
     return write_capture(
         out, mesh=synth.geometry.mesh, material=synth.material, cameras=synth.cameras, images=synth.images,
-        masks=list(synth.coverage) if masks else None, rig_spec=rig_spec, ambient=True, sensor=synth.sensor,
+        masks=list(synth.coverage) if masks else None, rig_spec=rig_spec,
+        ambient=synth.rig.environment is None, environment=synth.rig.environment_order, sensor=synth.sensor,
         noise=synth.noise,
         texture=None if synth.geometry.texture is None else stored_texture(synth.geometry.texture),
         fit_shininess=fit_shininess, fit_ks=fit_ks, shading=synth.shading,

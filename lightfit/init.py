@@ -152,8 +152,14 @@ def place_light(template, direction: jnp.ndarray, distance: jnp.ndarray, center:
 
 
 def candidate_rigs(problem: Problem, template: LightRig, count: int, seed: int) -> LightRig:
-    """``count`` candidate rigs stacked along a leading axis (unit intensities, ``template``'s ambient):
-    module docstring, steps 1-3."""
+    """``count`` candidate rigs stacked along a leading axis (unit intensities, ``template``'s ambient and
+    environment): module docstring, steps 1-3.
+
+    With an SH environment of order >= 1 in the template there are ``2 count``: each candidate and its
+    mirror (every light toward the opposite direction). Band 1 is any linear function of the normal, and
+    ``max(N.L, 0) = max(-N.L, 0) + N.L``, so a light and its antipode make the same diffuse image once the
+    environment takes the difference; only specular highlights (and shadows) tell them apart, and a search
+    over one hemisphere of directions would miss the true one half of the time."""
     kinds = template.kinds
     lambertian, highlight = closed_form_directions(problem)
     valid = problem.valid[:, None]
@@ -162,14 +168,19 @@ def candidate_rigs(problem: Problem, template: LightRig, count: int, seed: int) 
     table = jnp.concatenate([jnp.repeat(jnp.stack([lambertian, highlight]), repeat, axis=0),
                              fibonacci_directions(count, camera_side)])
     picks, rungs = candidate_plan(kinds, count, seed)
+    mirrored = template.environment is not None and template.environment.order >= 1
     lights = []
     for index, light in enumerate(template.lights):
         ladder = np.asarray(DISTANCE_LADDER if index == 0 else SECONDARY_DISTANCES)
         distances = jnp.asarray(ladder[rungs[:, index]], table.dtype) * problem.length_scale
         directions = table[picks[:, index]]
+        if mirrored:
+            directions = jnp.concatenate([directions, -directions])
+            distances = jnp.concatenate([distances, distances])
         lights.append(jax.vmap(lambda d, r, light=light: place_light(light, d, r, problem.center))(directions,
                                                                                                     distances))
-    ambient, environment = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (count,) + x.shape),
+    total = 2 * count if mirrored else count
+    ambient, environment = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (total,) + x.shape),
                                                   (template.ambient, template.environment))
     return LightRig(lights, ambient, environment)
 
