@@ -65,7 +65,7 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
             raise InvalidSceneError(f"rig.lights[{index}].kind: unknown light kind {kind!r}; "
                                     f"expected one of {sorted(LIGHT_KINDS)}")
     held = []
-    if effects.environment is not None and ambient:
+    if effects.environment is not None:
         held.append("ambient.intensity: not fitted separately (gauge: the constant ambient is the SH "
                     "environment's band 0, environment.L[0,0]); held at its initial value")
         ambient = False

@@ -156,7 +156,15 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                 explained.update(name for name in names
                                  if name.startswith((f"lights[{i}].", f"lights[{j}].")))
     if free.environment is not None:
-        flags.extend(_environment_flags(names, values, std, constrained, free, explained))
+        flags.extend(_environment_flags(names, values, std, constrained, correlation, free, explained))
+        specular = bool(np.any(np.asarray(numbers["material"].ks) > 0))
+        if free.environment >= 1 and not specular:
+            for index, light in enumerate(rig.lights):
+                flags.append(f"lights[{index}] ({light.kind}): with an SH environment of order >= 1 and no "
+                             "specular term its direction is ambiguous with the opposite one: "
+                             "max(N.L, 0) = max(-N.L, 0) + N.L and the environment's band 1 takes the N.L "
+                             "part, so the diffuse image cannot tell them apart (a highlight or cast shadows "
+                             "would); the fit tried both and kept the better, which may be noise")
     if free.shininess:
         k = names.index("material.shininess")
         relative = std[k] / max(values[k], 1e-12)
@@ -182,30 +190,48 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
     return tuple(flags)
 
 
-def _environment_flags(names, values, std, constrained, free: FreeParameters, explained: set) -> list[str]:
-    """Per SH band above 0: not constrained (it loads on the null space) or weakly constrained (standard
-    error above `_LOOSE_BAND` of the band-0 coefficient), in words; marks the band's names explained."""
+def _environment_flags(names, values, std, constrained, correlation, free: FreeParameters,
+                       explained: set) -> list[str]:
+    """Identifiability of an SH environment, in words, per band: not constrained (it loads on the null
+    space), trading against another band (coefficients of different bands correlated beyond
+    `_HIGH_CORRELATION`: the visible normals see only part of the sphere, e.g. one view of a convex object
+    sees half of it and its zonal bands along the view axis nearly coincide there), or weakly constrained
+    (standard error above `_LOOSE_BAND` of the band-0 coefficient). Marks the names it explains."""
     flags = []
     prefix = "environment."
-    base = {c: names.index(f"{prefix}L[0,0].{c}") for c in "rgb"}
-    reference = max(max(abs(values[k]) for k in base.values()), 1e-12)
-    for band in range(1, free.environment + 1):
-        entries = [names.index(f"{prefix}L[{band},{m}].{c}") for m in range(-band, band + 1) for c in "rgb"]
+    reference = max(max(abs(values[names.index(f"{prefix}L[0,0].{c}")]) for c in "rgb"), 1e-12)
+    bands = {band: [names.index(f"{prefix}L[{band},{m}].{c}") for m in range(-band, band + 1) for c in "rgb"]
+             for band in range(free.environment + 1)}
+    advice = ("the visible normals (and mirror directions) do not cover enough of the sphere (one view of a "
+              "convex object sees about half of it); add views from other sides or fit a lower order")
+    for band, entries in bands.items():
         loose = [names[k] for k in entries if not constrained[k]]
         worst = max(float(std[k]) for k in entries)
         if loose:
             flags.append(f"environment band {band} is not constrained by the data ({', '.join(loose)}): "
-                         "the visible normals (and mirror directions) do not cover enough of the sphere to "
-                         "separate its coefficients (one view of a convex object sees about half of it); add "
-                         "views from other sides or fit a lower order")
-        elif worst > _LOOSE_BAND * reference:
+                         + advice)
+            explained.update(names[k] for k in entries)
+        elif band > 0 and worst > _LOOSE_BAND * reference:
             flags.append(f"environment band {band} is weakly constrained: its largest standard error "
-                         f"({worst:.3g}) is {worst / reference:.2f} of the band-0 coefficient; the visible "
-                         "normals cover too little of the sphere (add views from other sides or fit a lower "
-                         "order)")
-        else:
-            continue
-        explained.update(names[k] for k in entries)
+                         f"({worst:.3g}) is {worst / reference:.2f} of the band-0 coefficient; " + advice)
+            explained.update(names[k] for k in entries)
+    pairs = []
+    for band, entries in bands.items():
+        for other in range(band + 1, free.environment + 1):
+            for i in entries:
+                for j in bands[other]:
+                    if names[i] in explained or names[j] in explained \
+                            or not (constrained[i] and constrained[j]):
+                        continue
+                    if abs(correlation[i, j]) > _HIGH_CORRELATION and names[i][-1] == names[j][-1]:
+                        pairs.append((names[i], names[j], float(correlation[i, j])))
+    if pairs:
+        shown = "; ".join(f"{a[len(prefix):-2]} ~ {b[len(prefix):-2]} (rho {rho:+.3f}, {a[-1]})"
+                          for a, b, rho in pairs[:6])
+        more = "; ..." if len(pairs) > 6 else ""
+        flags.append(f"environment bands trade against each other ({shown}{more}): only combinations of them "
+                     "are constrained, because " + advice)
+        explained.update(name for pair in pairs for name in pair[:2])
     return flags
 
 

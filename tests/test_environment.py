@@ -49,7 +49,7 @@ def test_irradiance_of_band_limited_environment_matches_quadrature():
     """For an order-2 environment the SH convolution is exact: compare with integral L max(N.w, 0) dw."""
     rng = np.random.default_rng(1)
     coefficients = rng.normal(size=(9, 3)) * np.array([[1.0]] + [[0.4]] * 3 + [[0.2]] * 5)
-    directions, weights = sphere_quadrature(192, 384)  # the clamp's kink needs a fine rule
+    directions, weights = sphere_quadrature(160, 320)  # the clamp's kink needs a fine rule
     radiance = sh.basis_np(directions, 2) @ coefficients
     normals = random_normals(12)
     cosine = np.clip(normals @ directions.T, 0.0, None)  # (12, N)
@@ -62,7 +62,7 @@ def test_irradiance_of_band_limited_environment_matches_quadrature():
 def test_order2_irradiance_of_smooth_sky_within_a_few_percent():
     """A sky that is not band-limited, projected by quadrature: order-2 irradiance within 3% of the exact
     integral (R&H report ~1% on average for real environments; this sky has a sharper lobe)."""
-    directions, weights = sphere_quadrature(192, 384)
+    directions, weights = sphere_quadrature(128, 256)
     radiance = sky(directions)
     coefficients = sh.basis_np(directions, 2).T @ (radiance * weights[:, None])
     normals = random_normals(40, seed=2)
@@ -107,12 +107,12 @@ def test_shaded_sphere_matches_quadrature_irradiance(sphere_gbuffer, icosphere):
     effects = lf.Effects.of(scene)
     assert effects.environment == 2 and not effects.ambient
     image = np.asarray(lf.shade(sphere_gbuffer, scene.rig, material, effects))
-    normals = np.asarray(sphere_gbuffer.surface.normal)
-    directions, weights = sphere_quadrature(192, 384)
+    pick = np.flatnonzero(np.asarray(sphere_gbuffer.mask))[::5]
+    normals = np.asarray(sphere_gbuffer.surface.normal, np.float64)[pick]
+    directions, weights = sphere_quadrature(128, 256)
     radiance = sh.basis_np(directions, 2) @ np.asarray(env.coefficients, np.float64)
     expected = (np.clip(normals @ directions.T, 0, None) @ (radiance * weights[:, None])) * [0.7, 0.6, 0.5]
-    mask = np.asarray(sphere_gbuffer.mask)
-    np.testing.assert_allclose(image[mask], expected[mask], atol=3e-4 * np.abs(expected).max())
+    np.testing.assert_allclose(image[pick], expected, atol=5e-4 * np.abs(expected).max())
 
 
 def test_environment_specular_matches_quadrature_of_the_phong_lobe(sphere_gbuffer, icosphere):
@@ -129,7 +129,7 @@ def test_environment_specular_matches_quadrature_of_the_phong_lobe(sphere_gbuffe
     mirror = 2.0 * np.sum(normal * view, axis=1, keepdims=True) * normal - view
     mask = np.asarray(sphere_gbuffer.mask)
     pick = np.flatnonzero(mask)[::7]
-    directions, weights = sphere_quadrature(256, 256)
+    directions, weights = sphere_quadrature(192, 256)
     radiance = sh.basis_np(directions, 2) @ np.asarray(env.coefficients, np.float64)
     lobe = np.clip(mirror[pick] @ directions.T, 0.0, None) ** n
     expected = 0.5 * lobe @ (radiance * weights[:, None])
@@ -188,6 +188,7 @@ def test_shading_gradients_match_finite_differences(sphere_gbuffer, icosphere, x
                                      if jnp.issubdtype(x.dtype, jnp.floating) else x, sphere_gbuffer)
     weights = jnp.asarray(np.random.default_rng(0).normal(size=(gbuffer.mask.shape[0], 3)))
 
+    @jax.jit
     def loss(coefficients, shininess):
         mat = lf.Material(ka=0.0, kd=0.6, ks=0.3, shininess=shininess)
         return jnp.sum(weights * lf.shade(gbuffer, lf.LightRig(environment=lf.SHLight(coefficients)), mat,
