@@ -325,8 +325,14 @@ def _add_environment(theta, param, gbuffer, effects, model, jacobian):
     basis = environment_basis(gbuffer, material, effects, order)  # (P, 3, n)
     coefficients = rig.environment.coefficients  # (n, 3)
     model = model + jnp.einsum("pci,ic->pc", basis, coefficients)
-    d_coefficients = jax.jacfwd(lambda t: param.unpack(t)[0].environment.coefficients)(theta)  # (n, 3, p)
-    jacobian = jacobian + jnp.einsum("pci,icq->pcq", basis, d_coefficients)
+    # L[i, c] = L0[i, c] + s * theta[start + 3 i + c] / column_scale[...] (`Parameterization.unpack`): each
+    # coefficient column is one basis image in one channel (a scatter, not a dense (n, 3, p) contraction).
+    n = coefficients.shape[0]
+    start = param.free.block_slices()["environment.coefficients"].start
+    for c in range(3):
+        columns = start + 3 * np.arange(n) + c
+        slope = param.environment_scale / param.column_scale[columns]  # (n,)
+        jacobian = jacobian.at[:, c, columns].add(basis[:, c, :] * slope)
     entries = _material_entries(param.free)
     if entries:
         def image(t):

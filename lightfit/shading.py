@@ -140,9 +140,22 @@ def environment_response(surface: Surface, material: Material, effects: Effects,
 
 def _environment_radiance(environment: SHLight, surface: Surface, material: Material,
                           effects: Effects) -> Float[Array, "... 3"]:
-    response = environment_response(surface, material, effects, environment.order)
+    """``sum_i response[..., c, i] L[i, c]`` (`environment_response`), contracted before the RGB factors."""
+    order = environment.order
+    coefficients = environment.coefficients
+    kd = material.kd * surface.albedo
     with jax.named_scope("environment"):
-        return jnp.einsum("...ci,ic->...c", response, environment.coefficients)
+        with jax.named_scope("diffuse"):
+            lobe = sh.cosine_lobe(order, coefficients.dtype)[:, None] * coefficients
+            out = kd * (sh.basis(surface.normal, order) @ lobe)
+        if effects.specular:
+            with jax.named_scope("specular"):
+                n_dot_v = dot(surface.normal, surface.view_dir)
+                mirror = 2.0 * n_dot_v[..., None] * surface.normal - surface.view_dir
+                exponent = material.shininess if effects.specular_model == "phong" else material.shininess / 4
+                lobe = sh.phong_lobe(exponent, order)[:, None] * coefficients
+                out = out + material.ks * (sh.basis(mirror, order) @ lobe)
+    return out
 
 
 def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Float[Array, "... 3"]:

@@ -160,8 +160,9 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         specular = bool(np.any(np.asarray(numbers["material"].ks) > 0))
         if free.environment >= 1 and not specular:
             for index, light in enumerate(rig.lights):
+                exactly = "" if light.kind == "directional" else "nearly "
                 flags.append(f"lights[{index}] ({light.kind}): with an SH environment of order >= 1 and no "
-                             "specular term its direction is ambiguous with the opposite one: "
+                             f"specular term its direction is {exactly}ambiguous with the opposite one: "
                              "max(N.L, 0) = max(-N.L, 0) + N.L and the environment's band 1 takes the N.L "
                              "part, so the diffuse image cannot tell them apart (a highlight or cast shadows "
                              "would); the fit tried both and kept the better, which may be noise")
