@@ -89,7 +89,7 @@ def _read_rig_spec(node: Node) -> tuple[tuple[LightSpec, ...], bool, AmbientLigh
                 samples = init.samples_per_side
         specs.append(LightSpec(kind, init, samples or DEFAULT_AREA_SAMPLES))
     if not specs and not ambient and _read_environment_spec(node)[0] is None:
-        raise node.error("the rig has no lights, no ambient term and no environment: nothing to fit")
+        raise node.error("the rig has no lights and no ambient term (and no environment): nothing to fit")
     return tuple(specs), ambient, initial_ambient
 
 

@@ -174,7 +174,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         raise CaptureError(f"write_capture: initial_environment has order {initial_environment.order}, "
                            f"environment is {environment}")
     if not specs and not ambient and environment is None:
-        raise CaptureError("write_capture: the rig has no lights, no ambient term and no environment: "
+        raise CaptureError("write_capture: the rig has no lights and no ambient term (and no environment): "
                            "nothing to fit")
     sensor = Sensor(exposure=1.0, srgb=True) if sensor is None else sensor
     noise = NoiseModel(bit_depth=8, srgb=sensor.srgb) if noise is None else noise

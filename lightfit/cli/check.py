@@ -36,7 +36,9 @@ def describe(capture, counts: Sequence[int]) -> str:
     sizes = sorted({f"{v.camera.width}x{v.camera.height}" for v in views})
     depth = {8: "8-bit", 16: "16-bit", 32: "float"}[capture.noise.bit_depth]
     lights = " + ".join(capture.rig_kinds) or "no lights"
-    if capture.ambient:
+    if capture.environment is not None:
+        lights += f" + SH environment (order {capture.environment})"
+    elif capture.ambient:
         lights += " + ambient"
     return (f"{len(views)} view{'s' if len(views) != 1 else ''} {', '.join(sizes)}, "
             f"{'sRGB' if capture.sensor.srgb else 'linear'} {depth}, rig: {lights}, "

@@ -40,6 +40,9 @@ def light_summary(result) -> tuple[list[str], list[str]]:
     if "ambient.intensity.r" in result.names or np.any(ambient > 0):
         geometry.append("ambient")
         intensity.append(vec(ambient))
+    if result.rig.environment is not None:
+        geometry.append(f"SH environment, order {result.rig.environment.order}")
+        intensity.append(f"{vec(result.rig.environment.coefficients[0])} (L[0,0])")
     return geometry, intensity
 
 def summary_rows(outcomes: Sequence[Outcome]) -> list[tuple[str, str, str, str, str, str]]:
