@@ -135,6 +135,19 @@ def accuracy_rows(configs: list[tuple[int, int]], noise: float) -> list[dict]:
     return rows
 
 
+def _parsed(row: dict) -> dict:
+    out = {}
+    for key, value in row.items():
+        try:
+            out[key] = int(value)
+        except ValueError:
+            try:
+                out[key] = float(value)
+            except ValueError:
+                out[key] = {"True": True, "False": False}.get(value, value)
+    return out
+
+
 def write_results(rows: list[dict], out: Path, tag: str, device: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for part in ("cost", "accuracy"):
@@ -145,6 +158,11 @@ def write_results(rows: list[dict], out: Path, tag: str, device: str) -> None:
             writer = csv.DictWriter(handle, fieldnames=list(chosen[0]))
             writer.writeheader()
             writer.writerows(chosen)
+    for part in ("cost", "accuracy"):  # a part not run this time keeps its last CSV in the summary
+        path = out / f"environment_{part}_{tag}.csv"
+        if path.exists() and not any(row["part"] == part for row in rows):
+            with open(path, newline="") as handle:
+                rows = rows + [_parsed(row) for row in csv.DictReader(handle)]
     lines = [f"# SH environment benchmark ({tag})", "",
              f"device: {device}; python {platform.python_version()}, jax {jax.__version__}; float32", ""]
     cost = [row for row in rows if row["part"] == "cost"]
