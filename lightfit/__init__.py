@@ -36,12 +36,20 @@ from lightfit.scene import (
     Mesh,
     PointLight,
     Scene,
+    SHLight,
     area_light_axes,
     area_samples_for,
     intrinsics,
 )
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb, srgb_to_linear
-from lightfit.shading import area_light_samples, shade, shade_light, shade_surface
+from lightfit.shading import (
+    area_light_samples,
+    environment_basis,
+    shade,
+    shade_environment,
+    shade_light,
+    shade_surface,
+)
 from lightfit.shadows import needs_shadows, with_visibility
 from lightfit.uncertainty import CramerRaoBound, cramer_rao_bound
 
@@ -50,13 +58,14 @@ __version__ = "0.1.0"
 __all__ = [
     "AmbientLight", "AreaLight", "BatchStats", "Camera", "CramerRaoBound", "DirectionalLight", "Effects",
     "FitOptions", "FitResult", "FreeParameters", "GBuffer", "InvalidSceneError", "LightRig", "Material",
-    "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "Scene", "Sensor",
-    "Surface", "angle_between_deg", "area_light_axes", "area_light_samples", "area_samples_for",
+    "Mesh", "NoiseModel", "Observation", "Parameterization", "PointLight", "Problem", "SHLight", "Scene",
+    "Sensor", "Surface", "angle_between_deg", "area_light_axes", "area_light_samples", "area_samples_for",
     "build_problem",
     "concatenate_gbuffers", "cramer_rao_bound", "fit", "fit_batch", "fit_captures", "fit_observations",
     "fit_problem", "fit_report", "fit_shadowed", "intrinsics", "linear_to_srgb", "needs_shadows", "prepare",
     "rasterize", "render",
     "render_gbuffer", "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light",
+    "shade_environment", "environment_basis",
     "shade_surface", "solve_rig", "srgb_to_linear",
     "traced_primitives", "traced_terms", "with_visibility", "__version__",
 ]

@@ -26,7 +26,8 @@ SpecularModel = Literal["phong", "blinn"]
 AlbedoSource = Literal["constant", "vertex", "texture"]
 
 #: The named scopes the shader opens, one per term.
-TERM_SCOPES = ("ambient", "directional", "point", "area", "diffuse", "specular", "attenuation", "shadow")
+TERM_SCOPES = ("ambient", "directional", "point", "area", "environment", "diffuse", "specular", "attenuation",
+               "shadow")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +46,8 @@ class Effects:
         shadows: trace cast shadows (each light's term times its per-pixel, per-sample visibility, carried
             by the surface: `lightfit.shadows`). `Effects.of` turns it on for a non-convex mesh or several
             objects (`lightfit.shadows.needs_shadows`); convex scenes keep a program without it.
+        environment: the SH order (0, 1 or 2) of the rig's environment (`lightfit.scene.SHLight`), or
+            ``None``: no environment term is traced.
     """
 
     light_kinds: tuple[str, ...] = ()
@@ -54,8 +57,12 @@ class Effects:
     shading: ShadingMode = "pixel"
     albedo: AlbedoSource = "constant"
     shadows: bool = False
+    environment: int | None = None
 
     def __post_init__(self):
+        if self.environment is not None and self.environment not in (0, 1, 2):
+            raise InvalidSceneError(f"effects.environment: expected an SH order 0, 1 or 2 or None, got "
+                                    f"{self.environment!r}")
         for kind in self.light_kinds:
             if kind not in LIGHT_KINDS:
                 raise InvalidSceneError(f"effects.light_kinds: unknown light kind {kind!r}; "
@@ -89,7 +96,7 @@ class Effects:
         ambient = bool(np.any(np.asarray(material.ka) * np.asarray(scene.ambient.intensity) != 0))
         return cls(light_kinds=scene.rig.kinds, ambient=ambient, specular=specular,
                    specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source,
-                   shadows=shadows_for(scene.mesh, shadows))
+                   shadows=shadows_for(scene.mesh, shadows), environment=scene.rig.environment_order)
 
     def check_rig(self, rig: LightRig) -> None:
         """Raise a clear error when a rig does not have the light kinds this `Effects` was made for."""
@@ -97,6 +104,10 @@ class Effects:
         if kinds != self.light_kinds:
             raise InvalidSceneError(f"lights: effects were derived for {self.light_kinds} but got {kinds}; "
                                     "derive them again with Effects.of(scene)")
+        if rig.environment_order != self.environment:
+            raise InvalidSceneError(f"environment: effects were derived for SH order {self.environment} but "
+                                    f"the rig's is {rig.environment_order}; derive them again with "
+                                    "Effects.of(scene)")
 
 
 def shadows_for(mesh, shadows: bool | None = None) -> bool:

@@ -9,10 +9,10 @@
 3. **Search.** Candidate lights on a grid: the two closed-form directions and a Fibonacci set over the
    camera side of the sphere (point and area lights at every rung of a distance ladder, from just above the
    surface to 100 radii), crossed with a few shininess values. For fixed geometry and shininess the image
-   is linear in every intensity and the ambient term, per channel, so each candidate rig is scored exactly
-   by a small non-negative least-squares solve (`nonnegative_solve`). Rigs are built light by light
-   (`search_starts`: matching pursuit with a beam of distinct basins); the best few start the nonlinear
-   solver.
+   is linear in every intensity, the ambient term and an SH environment's coefficients (signed: not
+   clamped), per channel, so each candidate rig is scored exactly by a small least-squares solve,
+   non-negative in the intensities (`nonnegative_solve`). Rigs are built light by light (`search_starts`:
+   matching pursuit with a beam of distinct basins); the best few start the nonlinear solver.
 
 Everything here is jit- and vmap-able over a batch of problems; padding rows (``problem.valid`` False) carry
 no weight and are left out of every quantile.
@@ -27,8 +27,8 @@ import numpy as np
 
 from lightfit.numerics import dot, positive_part, safe_normalize
 from lightfit.problem import Problem
-from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight
-from lightfit.shading import shade_ambient, shade_light
+from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight, SHLight
+from lightfit.shading import environment_basis, shade_ambient, shade_light
 
 _LIT_THRESHOLD = 0.05  # N.L below which a pixel is not used by the Lambertian solve (terminator, shadow)
 _TRIM_QUANTILE = 0.9  # residuals above this quantile are treated as highlights and dropped
@@ -127,21 +127,29 @@ def place_light(template, direction: jnp.ndarray, distance: jnp.ndarray, center:
                      samples_per_side=template.samples_per_side)
 
 
-def light_direction_table(problem: Problem, count: int, seed: int) -> jnp.ndarray:
+def light_direction_table(problem: Problem, count: int, seed: int, mirrored: bool = False) -> jnp.ndarray:
     """``(2 + count, 3)`` unit directions from the object toward candidate lights: the two closed-form
     directions, then a Fibonacci set of ``count`` within `SEARCH_CONE_DEG` of the camera side, turned about
-    the camera-side axis by a ``seed``-dependent angle (so another seed samples between the same rings)."""
+    the camera-side axis by a ``seed``-dependent angle (so another seed samples between the same rings).
+
+    ``mirrored`` (an SH environment of order >= 1 is fitted) appends every direction's opposite, twice the
+    rows: band 1 is any linear function of the normal, and ``max(N.L, 0) = max(-N.L, 0) + N.L``, so a light
+    and its antipode make the same diffuse image once the environment takes the difference; only
+    highlights (and shadows) tell them apart, and a search over one side would miss the true one half of
+    the time."""
     lambertian, highlight = closed_form_directions(problem)
     valid = problem.valid[:, None]
     camera_side = safe_normalize(jnp.sum(problem.gbuffer.surface.view_dir * valid, axis=0))
     grid = fibonacci_directions(count, camera_side, SEARCH_CONE_DEG, turn=0.618034 * seed)
-    return jnp.concatenate([jnp.stack([lambertian, highlight]), grid])
+    table = jnp.concatenate([jnp.stack([lambertian, highlight]), grid])
+    return jnp.concatenate([table, -table]) if mirrored else table
 
 
-def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
-    """Approximately ``argmin_x 0.5 x^T G x - x^T r`` subject to ``x >= 0``, batched over leading axes of
-    ``gram (..., n, n)`` and ``rhs (..., n)``, for small ``n`` (the intensities of a few lights and the
-    ambient term).
+def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray, signed: np.ndarray | None = None) -> jnp.ndarray:
+    """Approximately ``argmin_x 0.5 x^T G x - x^T r`` subject to ``x >= 0`` (except where the static bool
+    mask ``signed (n,)`` says a column is free of sign: an SH environment's coefficients), batched over
+    leading axes of ``gram (..., n, n)`` and ``rhs (..., n)``, for small ``n`` (the intensities of a few
+    lights, the ambient term, an environment's coefficients).
 
     Active-set removal (solve on the active columns, drop those that came out negative; ``n`` rounds),
     then `_NNLS_SWEEPS` sweeps of exact coordinate descent, which put back a column removal dropped wrongly
@@ -151,6 +159,7 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
     reaches no pixel) keeps scale 1 and is driven to 0 by a small ridge.
     """
     n = gram.shape[-1]
+    signed = np.zeros(n, bool) if signed is None else np.asarray(signed, bool)
     diagonal = jnp.diagonal(gram, axis1=-2, axis2=-1)
     scale = jnp.where(diagonal > 0, jnp.sqrt(jnp.where(diagonal > 0, diagonal, 1.0)), 1.0)
     unit = gram / (scale[..., :, None] * scale[..., None, :])
@@ -162,7 +171,7 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
         a = active.astype(gram.dtype)
         system = unit * a[..., :, None] * a[..., None, :] + eye * (1.0 - a)[..., None, :] + 1e-6 * eye
         x = jnp.where(active, jnp.linalg.solve(system, (b * a)[..., None])[..., 0], 0.0)
-        active = active & (x > 0)
+        active = active & ((x > 0) | signed)
     # Removal alone can drop a column the optimum needs (seen: 7% above the optimum on random designs);
     # exact coordinate-descent sweeps from there put it back.
     x = jnp.where(jnp.all(jnp.isfinite(x), axis=-1, keepdims=True), x, 0.0)
@@ -170,8 +179,8 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray) -> jnp.ndarray:
     for _ in range(_NNLS_SWEEPS):
         for i in range(n):
             step = (jnp.einsum("...j,...j->...", system[..., i, :], x) - b[..., i]) / system[..., i, i]
-            x = x.at[..., i].set(positive_part(x[..., i] - step))
-    return positive_part(x) / scale
+            x = x.at[..., i].set(x[..., i] - step if signed[i] else positive_part(x[..., i] - step))
+    return jnp.where(signed, x, positive_part(x)) / scale
 
 
 def _quadratic_cost(gram, rhs, target_square, x):
@@ -188,7 +197,8 @@ class _Beam(eqx.Module):
     kind: jnp.ndarray  # (B, K) kind index of the light chosen at each step (-1: not yet)
     direction: jnp.ndarray  # (B, K, 3) its direction from the object center
     rung: jnp.ndarray  # (B, K) its rung of DISTANCE_LADDER (0 for directional lights)
-    images: jnp.ndarray  # (B, P, 3, K + 1) weighted unit images of the chosen lights, the ambient last
+    images: jnp.ndarray  # (B, P, 3, K + 1 [+ E]) weighted unit images of the chosen lights, the ambient,
+    #                      the environment's basis
     cost: jnp.ndarray  # (B,) closed-form cost of the partial rig (inf: element not in use)
 
 
@@ -221,7 +231,9 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     dtype = problem.observed.dtype
     kinds = template.kinds
     num_lights = len(kinds)
-    table = light_direction_table(problem, directions, seed)
+    environment = template.environment
+    table = light_direction_table(problem, directions, seed,
+                                  mirrored=environment is not None and environment.order >= 1)
     distinct_kinds = tuple(dict.fromkeys(kinds))
     # The first template of each kind stands for every light of that kind while searching.
     # (With cast shadows it is shaded with that light's visibility: the current round's, see
@@ -272,9 +284,17 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         problem.gbuffer, AmbientLight(jnp.ones(3, dtype)), m, problem.effects))(materials) * w  # (M, P, 3)
     if not fit_ambient:
         ambient_image = jnp.zeros_like(ambient_image)
+    # Fixed columns of every partial rig: its lights (filled step by step), the ambient, and an environment's
+    # basis (signed coefficients); the candidate's column is appended last.
     m0 = jnp.arange(beam) % usable.shape[0]
     images0 = jnp.zeros((beam,) + problem.observed.shape + (num_lights + 1,), dtype)
-    images0 = images0.at[..., -1].set(ambient_image[m0])
+    images0 = images0.at[..., num_lights].set(ambient_image[m0])
+    if environment is not None:
+        environment_images = jax.vmap(lambda m: problem.exposure * environment_basis(
+            problem.gbuffer, m, problem.effects, environment.order))(materials) * w[..., None]  # (M, P, 3, E)
+        images0 = jnp.concatenate([images0, environment_images[m0]], axis=-1)
+    signed = np.arange(images0.shape[-1] + 1) > num_lights
+    signed[-1] = False
     empty_cost = jnp.where((jnp.arange(beam) < usable.shape[0]) & usable[m0], 0.5 * jnp.sum(target_square),
                            jnp.inf)
     state = _Beam(material=m0, remaining=jnp.tile(jnp.asarray([kinds.count(k) for k in distinct_kinds],
@@ -303,7 +323,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
                 bottom = jnp.concatenate([cross, own[..., None]], axis=-1)[..., None, :]
                 gram = jnp.concatenate([top, bottom], axis=-2)  # (chunk, B, 3, K+2, K+2)
                 rhs = jnp.concatenate([jnp.broadcast_to(fixed_rhs, cross.shape), rhs_c[..., None]], -1)
-                x = nonnegative_solve(gram, rhs)
+                x = nonnegative_solve(gram, rhs, signed=signed)
                 return jnp.sum(_quadratic_cost(gram, rhs, target_square, x), axis=-1)  # (chunk, B)
 
             chunks = indices.reshape(-1, 1) if indices.shape[0] % _SCORE_CHUNK else \
@@ -384,10 +404,11 @@ def _beam_rigs(problem: Problem, template: LightRig, materials: Material, state:
         lights.append(jax.vmap(lambda d, r, light=light: place_light(
             light, safe_normalize(d), ladder[r] * problem.length_scale, problem.center))(direction, rung))
     beam = state.cost.shape[0]
-    ambient = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (beam,) + x.shape), template.ambient)
+    ambient, environment = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (beam,) + x.shape),
+                                                  (template.ambient, template.environment))
     starts = _take(materials, state.material)
     rigs, cost = jax.vmap(lambda rig, material: solve_intensities(problem, rig, material, fit_ambient))(
-        LightRig(lights, ambient), starts)
+        LightRig(lights, ambient, environment), starts)
     return rigs, state.material, jnp.where(jnp.isfinite(state.cost), cost, jnp.inf)
 
 
@@ -406,7 +427,8 @@ def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.nda
 def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_ambient: bool
                       ) -> tuple[LightRig, jnp.ndarray]:
     """Best non-negative-clamped intensities (per channel) for fixed geometry, and the resulting cost
-    ``0.5 * sum(weighted residual^2)``. Without a free ambient term the rig's ambient is held. Jit- and
+    ``0.5 * sum(weighted residual^2)``. Without a free ambient term the rig's ambient is held. A rig with an
+    SH environment gets its coefficients solved too (appended columns, signed, not clamped). Jit- and
     vmap-able."""
     basis = basis_images(problem, rig, material)  # (P, 3, K+1)
     if not fit_ambient:
@@ -416,30 +438,25 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
     else:
         fixed_ambient = 0.0
         target = problem.observed
+    clamped = basis.shape[-1]  # intensity (and ambient) columns; environment columns follow, unclamped
+    if rig.environment is not None:
+        basis = jnp.concatenate([basis, problem.exposure * environment_basis(
+            problem.gbuffer, material, problem.effects, rig.environment.order)], axis=-1)
     w = problem.weights
     A = basis * w[..., None]
     b = target * w
     gram = jnp.einsum("pck,pcl->ckl", A, A)
     rhs = jnp.einsum("pck,pc->ck", A, b)
-    solution = nonnegative_solve(gram, rhs)  # (3, K[+1])
+    signed = np.arange(basis.shape[-1]) >= clamped
+    solution = nonnegative_solve(gram, rhs, signed=signed)  # (3, K[+1][+E]): environment columns signed
     model = jnp.einsum("pck,ck->pc", basis, solution) + fixed_ambient
     cost = 0.5 * jnp.sum(((model - problem.observed) * w) ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     lights = [eqx.tree_at(lambda li: li.intensity, light, solution[:, index])
               for index, light in enumerate(rig.lights)]
-    ambient = AmbientLight(solution[:, -1]) if fit_ambient else rig.ambient
-    return LightRig(lights, ambient), cost
-
-
-def score_candidates(problem: Problem, rigs: LightRig, materials: Material, fit_ambient: bool
-                     ) -> tuple[LightRig, jnp.ndarray]:
-    """Closed-form intensities and cost for every (rig, material) pair: ``rigs`` stacked ``(C, ...)``,
-    ``materials`` stacked ``(M, ...)``; returns rigs ``(C, M, ...)`` and costs ``(C, M)``. Candidates are
-    processed in chunks (bounded memory)."""
-    def one(rig):
-        return jax.vmap(lambda material: solve_intensities(problem, rig, material, fit_ambient))(materials)
-
-    return jax.lax.map(one, rigs, batch_size=_SCORE_CHUNK)
+    ambient = AmbientLight(solution[:, clamped - 1]) if fit_ambient else rig.ambient
+    environment = None if rig.environment is None else SHLight(solution[:, clamped:].T)
+    return LightRig(lights, ambient, environment), cost
 
 
 def unit_direction_toward(light, point: jnp.ndarray) -> jnp.ndarray:

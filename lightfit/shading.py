@@ -13,6 +13,19 @@ With ``effects.shadows`` each light's term (each area-light sample's weight) is 
 visibility ``(..., S)``, carried by the surface (`Surface.visibility`, computed once outside the solve by
 `lightfit.shadows`), in the ``"shadow"`` scope.
 
+An SH environment (`lightfit.scene.SHLight`, coefficients ``L_i`` per channel, `lightfit.sh` for the basis
+and frame) adds, per channel::
+
+    kd * albedo * sum_i A_l L_i Y_i(N)  +  ks * sum_i h_l(n) L_i Y_i(R_v)          (R_v = 2 (N.V) N - V)
+
+The first term is the exact irradiance of the band-limited environment (Ramamoorthi & Hanrahan's
+clamped-cosine constants ``A_l``). The second is the Phong lobe ``max(R_v . w, 0)^n`` convolved with the
+environment (Funk-Hecke, `lightfit.sh.phong_lobe`): the same lobe a directional light sees (``(R.V)^n`` with
+``R`` the mirror of ``L`` equals ``(R_v.L)^n``), with one approximation: the factor ``[N.L > 0]`` is dropped,
+so light from below the horizon that still falls in the lobe counts (small for ``n >~ 10`` away from grazing
+views). Blinn-Phong uses the Phong lobe of exponent ``n / 4`` (the usual equivalence of the two lobes). Both
+terms are linear in the coefficients (`environment_basis`).
+
 Only the terms the `Effects` call for are traced; each sits in a named scope (`lightfit.effects.TERM_SCOPES`).
 All functions are pure, jit-able and differentiable in every light and material parameter, with finite
 gradients everywhere thanks to `lightfit.numerics`.
@@ -24,10 +37,19 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from lightfit import sh
 from lightfit.effects import Effects
 from lightfit.numerics import dot, positive_part, safe_divide, safe_norm, safe_normalize, safe_pow
 from lightfit.raster import GBuffer, Surface
-from lightfit.scene import AreaLight, DirectionalLight, LightRig, Material, PointLight, area_light_axes
+from lightfit.scene import (
+    AreaLight,
+    DirectionalLight,
+    LightRig,
+    Material,
+    PointLight,
+    SHLight,
+    area_light_axes,
+)
 
 
 def _reflected(normal, view_dir, to_light, kd, material: Material, effects: Effects):
@@ -130,6 +152,46 @@ def _light_radiance(light, surface: Surface, material: Material, effects: Effect
         return _LIGHT_TERMS[light.kind](light, surface, kd, material, effects, visibility)
 
 
+def environment_response(surface: Surface, material: Material, effects: Effects, order: int
+                         ) -> Float[Array, "... 3 n"]:
+    """Radiance ``(..., 3, (order + 1)^2)`` toward the camera per unit SH coefficient (module docstring): the
+    environment's image is ``sum_i response[..., c, i] * L[i, c]`` per channel ``c``."""
+    kd = material.kd * surface.albedo
+    dtype = surface.position.dtype
+    with jax.named_scope("environment"):
+        with jax.named_scope("diffuse"):
+            response = kd[..., :, None] * (sh.basis(surface.normal, order)
+                                           * sh.cosine_lobe(order, dtype))[..., None, :]
+        if effects.specular:
+            with jax.named_scope("specular"):
+                n_dot_v = dot(surface.normal, surface.view_dir)
+                mirror = 2.0 * n_dot_v[..., None] * surface.normal - surface.view_dir
+                exponent = material.shininess if effects.specular_model == "phong" else material.shininess / 4
+                lobe = sh.basis(mirror, order) * sh.phong_lobe(exponent, order)
+                response = response + material.ks[:, None] * lobe[..., None, :]
+    return response
+
+
+def _environment_radiance(environment: SHLight, surface: Surface, material: Material,
+                          effects: Effects) -> Float[Array, "... 3"]:
+    """``sum_i response[..., c, i] L[i, c]`` (`environment_response`), contracted before the RGB factors."""
+    order = environment.order
+    coefficients = environment.coefficients
+    kd = material.kd * surface.albedo
+    with jax.named_scope("environment"):
+        with jax.named_scope("diffuse"):
+            lobe = sh.cosine_lobe(order, coefficients.dtype)[:, None] * coefficients
+            out = kd * (sh.basis(surface.normal, order) @ lobe)
+        if effects.specular:
+            with jax.named_scope("specular"):
+                n_dot_v = dot(surface.normal, surface.view_dir)
+                mirror = 2.0 * n_dot_v[..., None] * surface.normal - surface.view_dir
+                exponent = material.shininess if effects.specular_model == "phong" else material.shininess / 4
+                lobe = sh.phong_lobe(exponent, order)[:, None] * coefficients
+                out = out + material.ks * (sh.basis(mirror, order) @ lobe)
+    return out
+
+
 def _ambient_radiance(surface: Surface, rig: LightRig, material: Material) -> Float[Array, "... 3"]:
     with jax.named_scope("ambient"):
         return material.ka * rig.ambient.intensity * surface.albedo
@@ -144,6 +206,8 @@ def shade_surface(surface: Surface, rig: LightRig, material: Material,
         radiance = radiance + _ambient_radiance(surface, rig, material)
     for index, light in enumerate(rig.lights):
         radiance = radiance + _light_radiance(light, surface, material, effects, index)
+    if effects.environment is not None:
+        radiance = radiance + _environment_radiance(rig.environment, surface, material, effects)
     return radiance
 
 
@@ -178,6 +242,30 @@ def shade_ambient(gbuffer: GBuffer, ambient, material: Material, effects: Effect
         return jnp.zeros_like(gbuffer.surface.position)
     rig = LightRig((), ambient)
     return _on_gbuffer(gbuffer, lambda surface: _ambient_radiance(surface, rig, material), effects)
+
+
+def shade_environment(gbuffer: GBuffer, environment: SHLight, material: Material,
+                      effects: Effects) -> Float[Array, "... 3"]:
+    """The radiance ``(..., 3)`` of an SH environment alone on a G-buffer, 0 on background (``effects`` gives
+    the specular term and model; its ``environment`` field is not checked)."""
+    def shade_points(surface):
+        return _environment_radiance(environment, surface, material, effects)
+
+    return _on_gbuffer(gbuffer, shade_points, effects)
+
+
+def environment_basis(gbuffer: GBuffer, material: Material, effects: Effects, order: int
+                      ) -> Float[Array, "... 3 n"]:
+    """Per unit SH coefficient, the image ``(..., 3, (order + 1)^2)`` on a G-buffer (0 on background): the
+    columns of the closed-form solve and of the Jacobian (the image is linear in the coefficients)."""
+    n = sh.num_coefficients(order)
+
+    def flat(surface):
+        response = environment_response(surface, material, effects, order)
+        return response.reshape(response.shape[:-2] + (3 * n,))
+
+    images = _on_gbuffer(gbuffer, flat, effects)
+    return images.reshape(images.shape[:-1] + (3, n))
 
 
 def _on_gbuffer(gbuffer: GBuffer, shade_points, effects: Effects) -> Float[Array, "... 3"]:

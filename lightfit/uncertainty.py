@@ -37,6 +37,9 @@ _HIGH_CORRELATION = 0.99
 # A light is "not detected" when switching it off raises chi-square by less than this: the 99.9% point of
 # chi-square with 6 degrees of freedom (its 3 intensities and up to 3 geometry parameters vanish with it).
 _UNDETECTED_DELTA_CHI2 = 22.46
+# An SH band whose largest standard error exceeds this fraction of the environment's band-0 coefficient (same
+# channel) is "weakly constrained": the visible normals see too little of the sphere to pin it.
+_LOOSE_BAND = 0.25
 # A point or area light whose distance from the object has a relative standard error above this "acts as a
 # directional light": its distance is not constrained.
 _LOOSE_DISTANCE = 0.5
@@ -151,6 +154,17 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                              "constrained, not the split")
                 explained.update(name for name in names
                                  if name.startswith((f"lights[{i}].", f"lights[{j}].")))
+    if free.environment is not None:
+        flags.extend(_environment_flags(names, values, std, constrained, correlation, free, explained))
+        specular = bool(np.any(np.asarray(numbers["material"].ks) > 0))
+        if free.environment >= 1 and not specular:
+            for index, light in enumerate(rig.lights):
+                exactly = "" if light.kind == "directional" else "nearly "
+                flags.append(f"lights[{index}] ({light.kind}): with an SH environment of order >= 1 and no "
+                             f"specular term its direction is {exactly}ambiguous with the opposite one: "
+                             "max(N.L, 0) = max(-N.L, 0) + N.L and the environment's band 1 takes the N.L "
+                             "part, so the diffuse image cannot tell them apart (a highlight or cast shadows "
+                             "would); the fit tried both and kept the better, which may be noise")
     if free.shininess:
         k = names.index("material.shininess")
         relative = std[k] / max(values[k], 1e-12)
@@ -187,6 +201,51 @@ def inadequacy(numbers: dict, options, noise_known: bool, nfree: int) -> str:
     return (f"inadequate: a start of the search scored a cost of {float(numbers['best_start_cost']):.4g}, "
             f"below the solution's {float(numbers['solution_start_cost']):.4g}: a better basin was not "
             "reached")
+
+
+def _environment_flags(names, values, std, constrained, correlation, free: FreeParameters,
+                       explained: set) -> list[str]:
+    """Identifiability of an SH environment, in words, per band: not constrained (it loads on the null
+    space), trading against another band (coefficients of different bands correlated beyond
+    `_HIGH_CORRELATION`: the visible normals see only part of the sphere, e.g. one view of a convex object
+    sees half of it and its zonal bands along the view axis nearly coincide there), or weakly constrained
+    (standard error above `_LOOSE_BAND` of the band-0 coefficient). Marks the names it explains."""
+    flags = []
+    prefix = "environment."
+    reference = max(max(abs(values[names.index(f"{prefix}L[0,0].{c}")]) for c in "rgb"), 1e-12)
+    bands = {band: [names.index(f"{prefix}L[{band},{m}].{c}") for m in range(-band, band + 1) for c in "rgb"]
+             for band in range(free.environment + 1)}
+    advice = ("the visible normals (and mirror directions) do not cover enough of the sphere (one view of a "
+              "convex object sees about half of it); add views from other sides or fit a lower order")
+    for band, entries in bands.items():
+        loose = [names[k] for k in entries if not constrained[k]]
+        worst = max(float(std[k]) for k in entries)
+        if loose:
+            flags.append(f"environment band {band} is not constrained by the data ({', '.join(loose)}): "
+                         + advice)
+            explained.update(names[k] for k in entries)
+        elif band > 0 and worst > _LOOSE_BAND * reference:
+            flags.append(f"environment band {band} is weakly constrained: its largest standard error "
+                         f"({worst:.3g}) is {worst / reference:.2f} of the band-0 coefficient; " + advice)
+            explained.update(names[k] for k in entries)
+    pairs = []
+    for band, entries in bands.items():
+        for other in range(band + 1, free.environment + 1):
+            for i in entries:
+                for j in bands[other]:
+                    if names[i] in explained or names[j] in explained \
+                            or not (constrained[i] and constrained[j]):
+                        continue
+                    if abs(correlation[i, j]) > _HIGH_CORRELATION and names[i][-1] == names[j][-1]:
+                        pairs.append((names[i], names[j], float(correlation[i, j])))
+    if pairs:
+        shown = "; ".join(f"{a[len(prefix):-2]} ~ {b[len(prefix):-2]} (rho {rho:+.3f}, {a[-1]})"
+                          for a, b, rho in pairs[:6])
+        more = "; ..." if len(pairs) > 6 else ""
+        flags.append(f"environment bands trade against each other ({shown}{more}): only combinations of them "
+                     "are constrained, because " + advice)
+        explained.update(name for pair in pairs for name in pair[:2])
+    return flags
 
 
 def _finite_tree(tree):
