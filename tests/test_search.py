@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import lightfit as lf
+from lightfit.capture import read_capture
 from lightfit.init import nonnegative_solve
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -76,7 +77,7 @@ def _two_light_capture(tmp_path):
 
 
 def test_a_fit_the_data_contradict_is_not_a_success(tmp_path):
-    capture = lf.read_capture(_two_light_capture(tmp_path))
+    capture = read_capture(_two_light_capture(tmp_path))
     result = lf.fit(capture, kinds=("directional",))  # one light for two: no basin explains the photo
     assert "inadequate: reduced chi-square" in result.status, result.status
     assert not result.success
@@ -109,7 +110,7 @@ def test_randomized_recovery_subset(index):
 def test_auto_rig_finds_two_lights_and_says_why_not_three(tmp_path):
     from lightfit.fitting import choose_rig
 
-    capture = lf.read_capture(_two_light_capture(tmp_path))
+    capture = read_capture(_two_light_capture(tmp_path))
     result = choose_rig(capture, kinds=("directional",), max_lights=3)
     assert result.rig.kinds == ("directional", "directional"), result.rig_evidence
     assert result.success, result.status
