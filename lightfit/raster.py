@@ -1,4 +1,9 @@
-"""Rasterization: a triangle mesh and a pinhole camera to a G-buffer, once per view.
+"""Rasterization: a triangle mesh and a pinhole or orthographic camera to a G-buffer, once per view.
+
+**Orthographic cameras** reuse the pinhole machinery exactly: camera-space vertices are lifted to the plane
+``z = 1``, so the pinhole test through pixel ``(u, v)`` becomes the 2D test of ``K^-1 (u, v, 1)`` against the
+projected triangle and its barycentrics are the affine ones; the depth is those barycentrics applied to the
+vertices' real ``z`` (one more table entry per face, ``sum_i z_i n_i``), with no near plane.
 
 How it works, and why:
 
@@ -288,23 +293,32 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
     triangle table ``(F + 1, 10)`` in ``table_dtype`` (rows of binned faces: the three edge-plane normals
     ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``, computed in float64; other rows and the last
-    are 0)."""
+    are 0). Orthographic cameras: the vertices are lifted to ``z = 1`` and the table has 13 columns, the
+    last three ``sum_i z_i n_i`` (the depth plane)."""
     K = np.asarray(camera.K, dtype=np.float64)
     R = np.asarray(camera.R, dtype=np.float64)
     t = np.asarray(camera.t, dtype=np.float64)
     vertices = _rows_matmul(np.asarray(mesh.vertices, dtype=np.float64), R.T) + t
+    depth = None
+    if camera.orthographic:  # lifted to the plane z = 1 (module docstring); the depth goes in the table
+        depth = vertices[:, 2].copy()
+        vertices[:, 2] = 1.0
+        near = 0.5
     xyz = tuple(np.ascontiguousarray(vertices[:, k]) for k in range(3))
     faces = np.asarray(mesh.faces)
     n_faces = faces.shape[0]
     width, height = camera.width, camera.height
-    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
+    table = np.zeros((n_faces + 1, 10 if depth is None else 13), dtype=table_dtype)
     parts = []
     for start in range(0, n_faces, _FACE_CHUNK):
         chunk = faces[start:start + _FACE_CHUNK]
         corners = tuple(np.ascontiguousarray(chunk[:, k]) for k in range(3))
         ids, box, rows = _setup_faces(xyz, corners, K, near, cull_backfaces, width, height)
         ids += start
-        table[ids] = rows
+        table[ids, :10] = rows
+        if depth is not None:  # sum_i z_i n_i: the depth interpolated with the barycentrics is d.m / sum(w)
+            z = depth[chunk[ids - start]]  # (n, 3)
+            table[ids, 10:13] = sum(z[:, [i]] * rows[:, 3 * i:3 * i + 3] for i in range(3))
         parts.append((ids, *box))
     ids, col0, col1, row0, row1 = (np.concatenate(x) for x in zip(*parts, strict=True))
     if ids.size == 0:
@@ -366,10 +380,12 @@ def _pixel_rays(K_inv: Array, rows: Array, cols: Array) -> Array:
     return (cols[..., None] * K_inv[:, 0] + rows[..., None] * K_inv[:, 1] + K_inv[:, 2])
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "tile_size", "near"))
-def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 10"],
-             K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float):
-    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``'s last row is an all-zero pad."""
+@functools.partial(jax.jit, static_argnames=("width", "height", "tile_size", "near", "orthographic"))
+def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 T"],
+             K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float,
+             orthographic: bool = False):
+    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``'s last row is an all-zero pad.
+    Orthographic: the depth is the lifted triangle's depth plane (table columns 10-12), no near plane."""
     tiles_x = -(-width // tile_size)
     local = jnp.arange(tile_size * tile_size)
     local_row, local_col = local // tile_size, local % tile_size
@@ -386,8 +402,13 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
         planes = data[..., :9].reshape(data.shape[:2] + (3, 3))
         w = jnp.einsum("bpk,bcjk->bpcj", rays, planes)  # (B, P, C, 3)
         w_sum = jnp.sum(w, axis=-1)
-        depth = safe_divide(data[:, None, :, 9], w_sum)
-        inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & (depth > near)
+        if orthographic:
+            depth = safe_divide(jnp.einsum("bpk,bck->bpc", rays, data[..., 10:13]), w_sum)
+            in_front = True
+        else:
+            depth = safe_divide(data[:, None, :, 9], w_sum)
+            in_front = depth > near
+        inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & in_front
         depth = jnp.where(inside & on_image[..., None], depth, jnp.inf)
         best_depth = jnp.min(depth, axis=-1)
         # Exact ties go to the smaller id, within an item as across items: the result does not depend on how
@@ -434,6 +455,9 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
     mask = visible >= 0
     face = mesh.faces[jnp.where(mask, visible, 0)]  # (N, 3)
     cam_vertices = camera.world_to_camera(mesh.vertices)
+    if camera.orthographic:  # lifted to z = 1: the same coverage test and (affine) barycentrics
+        vertex_depth = cam_vertices[:, 2]
+        cam_vertices = cam_vertices.at[:, 2].set(1.0)
     v0, v1, v2 = (cam_vertices[face[:, i]] for i in range(3))
     rays = _pixel_rays(jnp.linalg.inv(camera.K), rows.astype(dtype), cols.astype(dtype))
     w = jnp.stack([jnp.sum(rays * jnp.cross(v1, v2), -1), jnp.sum(rays * jnp.cross(v2, v0), -1),
@@ -445,6 +469,8 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
     bary = jnp.clip(safe_divide(w, w_sum[:, None]), 0.0, 1.0)
     bary = safe_divide(bary, jnp.sum(bary, -1, keepdims=True))
     depth = safe_divide(det, w_sum)
+    if camera.orthographic:
+        depth = jnp.einsum("nk,nk->n", bary, vertex_depth[face])
 
     def interpolate(values):
         return jnp.einsum("nk,nkc->nc", bary, values[face])
@@ -461,14 +487,14 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
         albedo = interpolate(mesh.vertex_colors)
     else:
         albedo = jnp.ones_like(position)
-    view_dir = safe_normalize(camera.center - position)
+    view_dir = camera.toward_camera(position)
 
     def on_mask(x):
         return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
 
     surface = Surface(*(on_mask(x).reshape(height, width, 3) for x in (position, normal, albedo, view_dir)))
     vertex_surface = Surface(position=mesh.vertices, normal=mesh.vertex_normals, albedo=_vertex_albedo(mesh),
-                             view_dir=safe_normalize(camera.center - mesh.vertices))
+                             view_dir=camera.toward_camera(mesh.vertices))
     image = (height, width)
     return GBuffer(
         mask=mask.reshape(image),
@@ -492,7 +518,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
 
     Args:
         mesh: the triangle mesh, world space.
-        camera: OpenCV pinhole camera.
+        camera: OpenCV pinhole or orthographic camera (orthographic: no near-plane clipping, every face along
+            the axis is seen and the nearest ``z`` wins).
         smooth_normals: interpolate vertex normals (default) or use flat face normals.
         cull_backfaces: drop faces whose winding faces away from the camera (fine for closed meshes; keep them
             for open surfaces seen from behind).
@@ -514,5 +541,6 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
         tiles, tris = _batched_items(item_tile, item_tris, table.shape[0] - 1, items_per_batch)
         visible = _zbuffer(
             jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
-            width=camera.width, height=camera.height, tile_size=tile_size, near=float(near))
+            width=camera.width, height=camera.height, tile_size=tile_size, near=float(near),
+            orthographic=camera.orthographic)
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)

@@ -4,7 +4,9 @@ Conventions (see the README):
 
 * World units are arbitrary but consistent; scenes in this project are O(1) in size.
 * Camera: OpenCV pinhole. ``x_cam = R @ x_world + t``; camera axes x right, y down, z forward; a pixel's
-  center sits at integer coordinates ``(u, v) = (column, row)`` of ``K``'s image plane.
+  center sits at integer coordinates ``(u, v) = (column, row)`` of ``K``'s image plane. An orthographic camera
+  (``model="orthographic"``) shares the frame: view direction +z in camera space, ``(u, v, 1) = K (x, y, 1)``
+  (``fx``, ``fy``: pixels per world unit).
 * Light directions point *from the surface toward the light* and are unit vectors in world space.
 * Colors and intensities are linear RGB, shape ``(3,)``.
 
@@ -207,16 +209,24 @@ def area_weighted_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.
 # ------------------------------------------------------------------------------------------------- camera
 
 
+CAMERA_MODELS = ("pinhole", "orthographic")
+
+
 class Camera(eqx.Module):
-    """OpenCV pinhole camera.
+    """OpenCV pinhole camera, or an orthographic camera in the same frame.
 
     Attributes:
         K: ``(3, 3)`` intrinsics in pixels, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``; pixel centers at
             integer ``(u, v)``, so the image center of a ``W x H`` image is ``((W - 1) / 2, (H - 1) / 2)``.
+            Pinhole: ``(u, v, 1) ~ K x_cam``. Orthographic: ``(u, v, 1) = K (x_cam, y_cam, 1)``, so ``fx``,
+            ``fy`` are pixels per world unit and ``cx``, ``cy`` the pixel of the camera's axis.
         R: ``(3, 3)`` world-to-camera rotation.
         t: ``(3,)`` world-to-camera translation: ``x_cam = R @ x_world + t``.
         width: image width in pixels (static).
         height: image height in pixels (static).
+        model: ``"pinhole"`` (default) or ``"orthographic"`` (static). Both look along camera +z (x right, y
+            down); an orthographic camera sees every point along the axis (no near plane) and its view
+            direction is the same everywhere (`view_direction`).
     """
 
     K: Float[Array, "3 3"] = eqx.field(converter=_float_array)
@@ -224,6 +234,7 @@ class Camera(eqx.Module):
     t: Float[Array, "3"] = eqx.field(converter=_float_array)
     width: int = eqx.field(static=True, default=64)
     height: int = eqx.field(static=True, default=64)
+    model: str = eqx.field(static=True, default="pinhole")
 
     def __check_init__(self):
         if self.K.shape[-2:] != (3, 3) or self.R.shape[-2:] != (3, 3) or self.t.shape[-1:] != (3,):
@@ -236,10 +247,30 @@ class Camera(eqx.Module):
             raise InvalidSceneError(
                 f"camera: width and height must be positive ints, got {self.width}x{self.height}"
             )
+        if self.model not in CAMERA_MODELS:
+            raise InvalidSceneError(f"camera: model must be one of {CAMERA_MODELS}, got {self.model!r}")
+
+    @property
+    def orthographic(self) -> bool:
+        return self.model == "orthographic"
+
+    @property
+    def view_direction(self) -> Float[Array, "3"]:
+        """Orthographic cameras: the unit world direction from the scene toward the camera, ``-R^T e_z``."""
+        return -self.R[..., 2, :]
+
+    def toward_camera(self, points: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
+        """Unit vectors ``(..., 3)`` from world ``points`` toward the camera: toward its center (pinhole) or
+        the constant `view_direction` (orthographic)."""
+        points = jnp.asarray(points)
+        if self.orthographic:
+            return jnp.broadcast_to(self.view_direction, points.shape).astype(points.dtype)
+        return safe_normalize(self.center - points)
 
     @property
     def center(self) -> Float[Array, "3"]:
-        """Camera center in world coordinates, ``-R^T t``."""
+        """Camera center in world coordinates, ``-R^T t`` (for an orthographic camera: the point of its axis
+        at ``z_cam = 0``)."""
         return -self.R.T @ self.t
 
     def world_to_camera(self, points: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
@@ -249,6 +280,8 @@ class Camera(eqx.Module):
         """World points to pixel coordinates ``(u, v)`` and camera-space depth ``z``."""
         cam = self.world_to_camera(points)
         z = cam[..., 2]
+        if self.orthographic:
+            return cam[..., :2] @ self.K[:2, :2].T + self.K[:2, 2], z
         homogeneous = cam @ self.K.T
         return homogeneous[..., :2] / z[..., None], z
 
@@ -275,6 +308,19 @@ class Camera(eqx.Module):
         focal = 0.5 * height / np.tan(0.5 * np.deg2rad(fov_y_degrees))
         K = intrinsics(focal, focal, (width - 1) / 2.0, (height - 1) / 2.0)
         return cls(K=K, R=R, t=t, width=int(width), height=int(height))
+
+    @classmethod
+    def orthographic_look_at(cls, direction: ArrayLike, target: ArrayLike = (0.0, 0.0, 0.0),
+                             up: ArrayLike = (0.0, 1.0, 0.0), *, scale: float, width: int = 64,
+                             height: int = 64, distance: float = 10.0) -> Camera:
+        """An orthographic camera looking at ``target`` from ``direction`` (unit vector from the target toward
+        the camera), world ``up`` up in the image, ``scale`` pixels per world unit, ``target`` at the image
+        center; the camera's ``z = 0`` plane is ``distance`` in front of the target."""
+        eye = np.asarray(target, np.float64) + distance * np.asarray(direction, np.float64) / max(
+            float(np.linalg.norm(direction)), 1e-300)
+        pose = cls.look_at(eye, target, up, width=width, height=height)
+        K = intrinsics(scale, scale, (width - 1) / 2.0, (height - 1) / 2.0)
+        return cls(K=K, R=pose.R, t=pose.t, width=int(width), height=int(height), model="orthographic")
 
     @classmethod
     def from_opengl(cls, camera_to_world: ArrayLike, K: ArrayLike, *, width: int, height: int) -> Camera:

@@ -73,9 +73,11 @@ def sees_mesh(mesh: Mesh, camera: Camera) -> bool:
     vertices = np.asarray(mesh.vertices, np.float64)
     cam = vertices @ np.asarray(camera.R, np.float64).T + np.asarray(camera.t, np.float64)
     z = cam[:, 2]
-    front = z > 1e-6
+    front = np.ones_like(z, bool) if camera.orthographic else z > 1e-6
     if not front.any():
         return False
+    if camera.orthographic:
+        cam[:, 2] = 1.0
     projected = cam[front] @ np.asarray(camera.K, np.float64).T
     uv = projected[:, :2] / projected[:, 2:3]
     inside = ((uv[:, 0] >= -0.5) & (uv[:, 0] <= camera.width - 0.5) & (uv[:, 1] >= -0.5)

@@ -16,6 +16,7 @@ from lightfit.capture.atomic import write_text
 from lightfit.capture.nodes import Node
 from lightfit.capture.types import DEFAULT_AREA_SAMPLES
 from lightfit.scene import (
+    CAMERA_MODELS,
     LIGHT_KINDS,
     AmbientLight,
     AreaLight,
@@ -158,13 +159,18 @@ def material_from_json(data: dict, *, file: str = "<json>", path: str = "materia
 
 
 def camera_to_json(camera: Camera) -> dict:
-    """``{"K": 3x3, "R": 3x3, "t": [x, y, z], "width": W, "height": H}`` (OpenCV convention)."""
-    return {"K": floats(camera.K), "R": floats(camera.R), "t": floats(camera.t),
-            "width": int(camera.width), "height": int(camera.height)}
+    """``{"K": 3x3, "R": 3x3, "t": [x, y, z], "width": W, "height": H}`` (OpenCV convention), plus
+    ``"model": "orthographic"`` for an orthographic camera (``"pinhole"`` is the default and not written)."""
+    out = {"K": floats(camera.K), "R": floats(camera.R), "t": floats(camera.t),
+           "width": int(camera.width), "height": int(camera.height)}
+    if camera.model != "pinhole":
+        out["model"] = camera.model
+    return out
 
 
 def camera_from_node(node: Node) -> Camera:
-    node.check_keys(("K", "R", "t", "width", "height"))
+    node.check_keys(("K", "R", "t", "width", "height", "model"))
+    model = node["model"].choice(CAMERA_MODELS) if node.has("model") else "pinhole"
     K = node["K"].array((3, 3))
     if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or not np.allclose(K[2], (0.0, 0.0, 1.0)):
         raise node["K"].expected("intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
@@ -173,7 +179,7 @@ def camera_from_node(node: Node) -> Camera:
         raise node["R"].expected("a rotation matrix (R R^T = I, det R = +1)")
     t = node["t"].array((3,))
     width, height = node["width"].integer(minimum=1), node["height"].integer(minimum=1)
-    return Camera(K=K, R=R, t=t, width=width, height=height)
+    return Camera(K=K, R=R, t=t, width=width, height=height, model=model)
 
 
 def camera_from_json(data: dict, *, file: str = "<json>", path: str = "camera") -> Camera:

@@ -245,6 +245,9 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
         entry["camera"] = camera_to_json(camera)
         entries.append(entry)
         K = np.asarray(camera.K, np.float64)
+        if camera.orthographic and cameras_format == "transforms":
+            raise CaptureError(f"write_capture: cameras[{index}] is orthographic, which transforms.json "
+                               "cannot express (use cameras_format='scene')")
         if K[0, 1] != 0 and cameras_format == "transforms":
             raise CaptureError(
                 f"write_capture: cameras[{index}] has skew, which transforms.json cannot express")
