@@ -77,12 +77,19 @@ class Effects:
         ``specular`` overrides the detection from ``ks`` (a fit that frees ``ks`` needs the term traced).
         Ambient is traced when ``ka * Ia`` is not identically zero.
         """
-        material = scene.material
+        return cls.of_lighting(scene.rig, scene.material, albedo=scene.mesh.albedo_source, shading=shading,
+                               specular_model=specular_model, specular=specular)
+
+    @classmethod
+    def of_lighting(cls, rig: LightRig, material, *, albedo: str = "constant", shading: ShadingMode = "pixel",
+                    specular_model: SpecularModel = "phong", specular: bool | None = None) -> Effects:
+        """`of` for a rig and material on geometry whose albedo comes from ``albedo`` (``"constant"``,
+        ``"vertex"`` or ``"texture"``): geometry without a mesh, such as a normal map."""
         if specular is None:
             specular = bool(np.any(np.asarray(material.ks) > 0))
-        ambient = bool(np.any(np.asarray(material.ka) * np.asarray(scene.ambient.intensity) != 0))
-        return cls(light_kinds=scene.rig.kinds, ambient=ambient, specular=specular,
-                   specular_model=specular_model, shading=shading, albedo=scene.mesh.albedo_source)
+        ambient = bool(np.any(np.asarray(material.ka) * np.asarray(rig.ambient.intensity) != 0))
+        return cls(light_kinds=rig.kinds, ambient=ambient, specular=specular,
+                   specular_model=specular_model, shading=shading, albedo=albedo)
 
     def check_rig(self, rig: LightRig) -> None:
         """Raise a clear error when a rig does not have the light kinds this `Effects` was made for."""

@@ -73,13 +73,14 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
     return free, tuple(held)
 
 
-def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
+def prepare(mesh: Mesh | None, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
             ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False,
             fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
             specular: bool | None = None
             ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
     """The effects to trace, the free parameters and what is held (in words) for a fit of this rig: the one
-    place where both are derived for a fit."""
+    place where both are derived for a fit. ``mesh`` is ``None`` for geometry without one (a normal map:
+    constant albedo)."""
     if kinds is None:
         if initial_rig is None:
             raise InvalidSceneError("fit: give the light kinds to fit (kinds=...) or an initial_rig")
@@ -91,7 +92,8 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
         specular = bool(np.any(np.asarray(material.ks) > 0)) or fit_ks
     fixed_ambient = initial_rig is not None and bool(np.any(np.asarray(initial_rig.ambient.intensity) > 0))
     effects = Effects(light_kinds=kinds, ambient=ambient or fixed_ambient, specular=specular,
-                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source)
+                      specular_model=specular_model, shading=shading,
+                      albedo="constant" if mesh is None else mesh.albedo_source)
     free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
                                  albedo_scale=fit_albedo_scale, effects=effects)
     return effects, free, held
@@ -319,7 +321,8 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
                                   specular_model=specular_model, specular=specular)
     sensor = Sensor() if sensor is None else sensor
     problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
-                               pixel_fraction=options.pixel_fraction, seed=options.seed)
+                               pixel_fraction=options.pixel_fraction, seed=options.seed,
+                               edge_band=options.edge_band)
     result = fit_problem(problem, free, options=options, initial_rig=initial_rig, noise=noise,
                          templates=templates, held=held)
     return dataclasses.replace(result, time_s=time.perf_counter() - start)
@@ -354,6 +357,12 @@ def capture_templates(capture, kinds=None) -> tuple | None:
                  for spec in capture.rig_spec)
 
 
+def capture_geometry(capture):
+    """The capture's normal-map `GBuffer` ``(H, W)`` (shared by its views), or ``None`` for a mesh capture
+    (each view is rasterized)."""
+    return None if capture.normal_map is None else capture.normal_map.gbuffer()
+
+
 def capture_observations(capture) -> list[Observation]:
     return [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name)
             for view in capture.views]
@@ -366,8 +375,11 @@ def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     noise = capture_noise(capture)
     observations = capture_observations(capture)
     groups = [[view] for view in observations] if per_image else [observations]
+    geometry = capture_geometry(capture)
     problems = [build_problem(capture.mesh, capture.material, group, effects, capture.sensor, noise,
-                              pixel_fraction=options.pixel_fraction, seed=options.seed)[0]
+                              pixel_fraction=options.pixel_fraction, seed=options.seed,
+                              edge_band=options.edge_band,
+                              gbuffers=None if geometry is None else [geometry] * len(group))[0]
                 for group in groups]
     member = dict(free=free, initial_rig=settings["initial_rig"], templates=capture_templates(capture, kinds),
                   noise=noise, held=held)

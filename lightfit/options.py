@@ -57,6 +57,8 @@ class FitOptions:
         pixel_fraction: use a random fraction of the usable pixels.
         seed: for candidates and pixel subsampling.
         record_history: also record the cost after each step of the final solve (for convergence plots).
+        edge_band: foreground pixels within this many pixels of the G-buffer's silhouette (coverage edge) are
+            left out (default 1): a real photo's silhouette pixels mix object and background. 0 keeps them.
     """
 
     solver: SolverName = "lm"
@@ -73,6 +75,7 @@ class FitOptions:
     pixel_fraction: float = 1.0
     seed: int = 0
     record_history: bool = False
+    edge_band: int = 1
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -85,6 +88,8 @@ class FitOptions:
                                     f"got {self.robust!r}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
+        if not isinstance(self.edge_band, int) or self.edge_band < 0:
+            raise InvalidSceneError(f"fit: edge_band must be an int >= 0, got {self.edge_band!r}")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
 

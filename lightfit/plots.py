@@ -46,19 +46,17 @@ def view_panels(capture, result, views: Sequence | None = None) -> list[ViewPane
     outside the mask, saturated) are NaN.
     """
     from lightfit.effects import Effects
-    from lightfit.raster import rasterize
     from lightfit.render import render_gbuffer
-    from lightfit.scene import Scene
     from lightfit.sensor import linear_to_srgb_np, srgb_to_linear_np
 
     views = capture.views if views is None else views
-    scene = Scene(capture.mesh, result.material, rig=result.rig)
-    effects = Effects.of(scene, shading=capture.shading, specular_model=capture.specular_model,
-                         specular=capture.effects().specular)
+    effects = Effects.of_lighting(result.rig, result.material, albedo=capture.albedo_source,
+                                  shading=capture.shading, specular_model=capture.specular_model,
+                                  specular=capture.effects().specular)
     srgb = capture.sensor.srgb
     panels = []
     for view in views:
-        gbuffer = rasterize(capture.mesh, view.camera)
+        gbuffer = capture.gbuffer(view)
         stored = np.asarray(render_gbuffer(gbuffer, result.rig, result.material, capture.sensor, effects),
                             dtype=np.float64)
         fitted_linear = srgb_to_linear_np(stored) if srgb else stored

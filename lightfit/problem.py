@@ -40,7 +40,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.effects import Effects
 from lightfit.numerics import clipped_normal_mean, safe_divide
-from lightfit.raster import GBuffer, rasterize
+from lightfit.raster import GBuffer, rasterize, silhouette_band
 from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 from lightfit.shading import shade, shade_ambient, shade_light
@@ -186,31 +186,62 @@ def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, ke
     return GBuffer(mask, depth, triangle_id, barycentrics, vertex_ids, front_facing, surface, vertex_surface)
 
 
-def build_problem(mesh: Mesh, material: Material, observations: list[Observation], effects: Effects,
+def gbuffer_bounds(gbuffers) -> tuple[np.ndarray, float]:
+    """`scene_bounds` of the foreground points of G-buffers (geometry without a mesh, e.g. a normal map):
+    their bounding-box center ``(3,)`` and bounding-sphere radius (host; radius 1 when all points coincide,
+    as on an orthographic normal map without depth)."""
+    points = np.concatenate([np.asarray(g.surface.position).reshape(-1, 3)[np.asarray(g.mask).reshape(-1)]
+                             for g in gbuffers])
+    if len(points) == 0:
+        return np.zeros(3), 1.0
+    center = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    radius = float(np.max(np.linalg.norm(points - center, axis=1)))
+    return center, radius if radius > 0 else 1.0
+
+
+def build_problem(mesh: Mesh | None, material: Material, observations: list[Observation], effects: Effects,
                   sensor: Sensor, noise: NoiseModel | None = None, *, pixel_fraction: float = 1.0,
-                  seed: int = 0) -> tuple[Problem, PixelLayout]:
+                  seed: int = 0, gbuffers: list[GBuffer] | None = None, edge_band: int = 0
+                  ) -> tuple[Problem, PixelLayout]:
     """Rasterize every view once and gather the usable pixels into one `Problem`, padded to its bucket.
 
     Args:
+        mesh: the object, or ``None`` when ``gbuffers`` are given.
         pixel_fraction: keep this fraction of usable pixels (a random subset, fixed by ``seed``): a knob that
             trades accuracy for time.
+        gbuffers: per observation, its ``(H, W)`` G-buffer (e.g. `lightfit.raster.gbuffer_from_normal_map`)
+            instead of rasterizing ``mesh``.
+        edge_band: leave out foreground pixels within this many pixels of the silhouette
+            (`lightfit.raster.silhouette_band`): their photo mixes object and background.
 
     Raises:
         InvalidSceneError: a photo of the wrong shape, or no usable pixel in any view.
     """
     if not 0 < pixel_fraction <= 1:
         raise InvalidSceneError(f"fit: pixel_fraction must be in (0, 1], got {pixel_fraction}")
+    if (mesh is None) == (gbuffers is None):
+        raise InvalidSceneError("fit: give the geometry as a mesh or as per-view G-buffers (one of the two)")
+    if gbuffers is not None and len(gbuffers) != len(observations):
+        raise InvalidSceneError(f"fit: {len(gbuffers)} G-buffers for {len(observations)} observations")
+    if gbuffers is not None and effects.shading != "pixel":
+        raise InvalidSceneError("fit: geometry without a mesh (a normal map) is shaded per pixel only")
     rng = np.random.default_rng(seed)
+    given = gbuffers
     gbuffers, observed, indices, flat_index = [], [], [], []
     offset = 0
-    for view in observations:
+    for number, view in enumerate(observations):
         camera = view.camera
         expected = (camera.height, camera.width, 3)
         if view.pixels.shape != expected:
             raise InvalidSceneError(f"{view.name}: photo has shape {view.pixels.shape}, "
                                     f"the camera expects {expected}")
-        gbuffer = rasterize(mesh, camera)
+        gbuffer = rasterize(mesh, camera) if given is None else given[number]
+        if gbuffer.shape != (camera.height, camera.width):
+            raise InvalidSceneError(f"{view.name}: G-buffer has shape {gbuffer.shape}, the camera expects "
+                                    f"{(camera.height, camera.width)}")
         usable = np.array(gbuffer.mask)
+        if edge_band > 0:
+            usable &= ~silhouette_band(usable, edge_band)
         if view.mask is not None:
             usable &= np.asarray(view.mask, dtype=bool)
         saturated = view.saturated if view.saturated is not None else np.any(view.pixels >= 1.0, axis=-1)
@@ -233,7 +264,7 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
         raise InvalidSceneError("fit: no usable pixel in any view (object not visible, masked out or "
                                 "saturated)")
     size = pixel_bucket(total)
-    dtype = mesh.vertices.dtype
+    dtype = mesh.vertices.dtype if mesh is not None else gbuffers[0].surface.position.dtype
     padding = size - total
     observed_all = np.concatenate(observed + [np.zeros((padding, 3))])
     valid = np.arange(size) < total
@@ -245,7 +276,7 @@ def build_problem(mesh: Mesh, material: Material, observations: list[Observation
     view_index = np.concatenate([np.full(len(index), number) for number, index in enumerate(indices)]
                                 + [np.full(padding, -1)])
     index_all = np.concatenate(flat_index + [np.zeros(padding, np.int64)])
-    center, radius = scene_bounds(mesh)
+    center, radius = scene_bounds(mesh) if mesh is not None else gbuffer_bounds(gbuffers)
     problem = Problem(
         gbuffer=_compact_views(tuple(gbuffers), jnp.asarray(index_all, jnp.int32),
                                keep_vertices=effects.shading == "vertex"),

@@ -50,7 +50,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.numerics import safe_divide, safe_normalize
-from lightfit.scene import Camera, Mesh
+from lightfit.scene import Camera, InvalidSceneError, Mesh
 
 
 class Surface(eqx.Module):
@@ -544,3 +544,108 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
             width=camera.width, height=camera.height, tile_size=tile_size, near=float(near),
             orthographic=camera.orthographic)
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
+
+
+def gbuffer_from_normal_map(camera: Camera, normals, mask, *, depth=None, position=None,
+                            albedo=None) -> GBuffer:
+    """A `GBuffer` ``(H, W)`` read straight from a per-pixel normal map: geometry without a mesh.
+
+    Args:
+        camera: the camera whose pixel grid the maps are on (``H, W = camera.height, camera.width``).
+        normals: ``(H, W, 3)`` world-space normals toward the outside (normalized here; zero-length or
+            non-finite normals leave their pixel out of the mask).
+        mask: ``(H, W)`` bool, True on the object.
+        depth: optional ``(H, W)`` camera-space ``z`` of the surface; pinhole cameras place the point at
+            ``depth * K^-1 (u, v, 1)``, orthographic ones at ``(K^-1 (u, v, 1) x, y, depth)``.
+        position: optional ``(H, W, 3)`` world positions (wins over ``depth``).
+        albedo: optional ``(H, W, 3)`` albedo multiplier (default ones).
+
+    Without ``depth`` and ``position`` an orthographic camera puts the points on its ``z = 0`` plane
+    (directional lights and the view direction do not depend on where they are); a pinhole camera needs one
+    of them (its view direction does).
+
+    Raises:
+        InvalidSceneError: arrays of the wrong shape, or a pinhole camera without depth or position.
+
+    The G-buffer has no triangles (``triangle_id`` -1, zero barycentrics, one dummy vertex), so it is
+    shaded per pixel only.
+    """
+    height, width = camera.height, camera.width
+    normals = np.asarray(normals, np.float64)
+    mask = np.asarray(mask, bool)
+    if normals.shape != (height, width, 3):
+        raise InvalidSceneError(f"normal map: expected shape ({height}, {width}, 3), got {normals.shape}")
+    if mask.shape != (height, width):
+        raise InvalidSceneError(f"normal map mask: expected shape ({height}, {width}), got {mask.shape}")
+    length = np.linalg.norm(normals, axis=-1)
+    good = np.isfinite(length) & (length > 1e-6)
+    mask = mask & good
+    unit = np.where(good[..., None], normals / np.where(good, length, 1.0)[..., None], 0.0)
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([cols, rows, np.ones_like(rows)], axis=-1) @ np.linalg.inv(np.asarray(camera.K,
+                                                                                          np.float64)).T
+    R, t = np.asarray(camera.R, np.float64), np.asarray(camera.t, np.float64)
+    if position is not None:
+        position = np.asarray(position, np.float64)
+        if position.shape != (height, width, 3):
+            raise InvalidSceneError(f"normal map position: expected shape ({height}, {width}, 3), "
+                                    f"got {position.shape}")
+        cam_z = (position @ R.T + t)[..., 2]
+    else:
+        if depth is None:
+            if not camera.orthographic:
+                raise InvalidSceneError("normal map: a pinhole camera needs a depth or position map (the "
+                                        "view direction depends on where the surface is)")
+            depth = np.zeros((height, width))
+        depth = np.asarray(depth, np.float64)
+        if depth.shape != (height, width):
+            raise InvalidSceneError(f"normal map depth: expected shape ({height}, {width}), "
+                                    f"got {depth.shape}")
+        cam = rays * depth[..., None] if not camera.orthographic else np.concatenate(
+            [rays[..., :2], depth[..., None]], axis=-1)
+        position = (cam - t) @ R  # x_world = R^T (x_cam - t)
+        cam_z = depth
+    finite = np.all(np.isfinite(position), axis=-1)
+    mask = mask & finite
+    albedo = np.ones((height, width, 3)) if albedo is None else np.asarray(albedo, np.float64)
+    if albedo.shape != (height, width, 3):
+        raise InvalidSceneError(f"normal map albedo: expected shape ({height}, {width}, 3), "
+                                f"got {albedo.shape}")
+    dtype = jnp.result_type(float)
+    on = mask[..., None]
+
+    def as_array(x):
+        return jnp.asarray(np.where(on if x.ndim == 3 else mask, x, 0.0), dtype)
+
+    position = np.where(on, position, 0.0)
+    view_dir = camera.toward_camera(jnp.asarray(position, dtype))
+    surface = Surface(as_array(position), as_array(unit), as_array(albedo), as_array(np.asarray(view_dir)))
+    one = jnp.zeros((1, 3), dtype)
+    return GBuffer(
+        mask=jnp.asarray(mask),
+        depth=as_array(np.where(np.isfinite(cam_z), cam_z, 0.0)),
+        triangle_id=jnp.full((height, width), -1, jnp.int32),
+        barycentrics=jnp.zeros((height, width, 3), dtype),
+        vertex_ids=jnp.zeros((height, width, 3), jnp.int32),
+        front_facing=jnp.asarray(mask),
+        surface=surface,
+        vertex_surface=Surface(one, one, jnp.ones((1, 3), dtype), one),
+    )
+
+
+def silhouette_band(mask, width: int) -> np.ndarray:
+    """``(H, W)`` bool: pixels of ``mask`` (the G-buffer's coverage) within ``width`` pixels (Chebyshev
+    distance) of an uncovered pixel: the silhouette band, whose photographed values mix object and background
+    (a lens, a pixel filter or a mask drawn on the photo). The image border is not a silhouette. Host NumPy;
+    ``width = 0`` gives an empty band."""
+    mask = np.asarray(mask, bool)
+    band = np.zeros_like(mask)
+    if width <= 0:
+        return band
+    outside = np.pad(~mask, width, constant_values=False)
+    height, wide = mask.shape
+    near = np.zeros_like(mask)
+    for dy in range(-width, width + 1):
+        for dx in range(-width, width + 1):
+            near |= outside[width + dy:width + dy + height, width + dx:width + dx + wide]
+    return mask & near

@@ -250,6 +250,12 @@ class Camera(eqx.Module):
         if self.model not in CAMERA_MODELS:
             raise InvalidSceneError(f"camera: model must be one of {CAMERA_MODELS}, got {self.model!r}")
 
+    def same_as(self, other: Camera, atol: float = 1e-9) -> bool:
+        """Whether ``other`` is the same camera (model, size, ``K``, ``R``, ``t`` within ``atol``; host)."""
+        return (self.model == other.model and self.width == other.width and self.height == other.height
+                and all(np.allclose(np.asarray(getattr(self, k)), np.asarray(getattr(other, k)), rtol=0,
+                                    atol=atol) for k in ("K", "R", "t")))
+
     @property
     def orthographic(self) -> bool:
         return self.model == "orthographic"

@@ -31,6 +31,7 @@ Modules (small, one seam each; every public name is re-exported here):
 ``truth``      ``truth.json``: `read_truth`, `write_truth`, `truth_to_json`
 ``images``     photos and masks through OpenCV (imported only by the modules below)
 ``meshes``     meshes through trimesh
+``normal_maps``  normal-map geometry (``scene.json``'s ``normal_map``: ``.npy`` arrays and a mask PNG)
 ``reader``     `read_capture`
 ``writer``     `write_capture`, `check_destination`
 
@@ -66,6 +67,7 @@ from lightfit.capture.types import (
     Capture,
     CaptureError,
     LightSpec,
+    NormalMap,
     Truth,
     View,
 )
@@ -81,6 +83,7 @@ if TYPE_CHECKING:
         write_mask,
     )
     from lightfit.capture.meshes import load_mesh
+    from lightfit.capture.normal_maps import read_normal_map, write_normal_map
     from lightfit.capture.reader import MIN_SIGNAL_PIXELS, read_capture, require_signal
     from lightfit.capture.writer import check_destination, write_capture
 
@@ -89,6 +92,7 @@ _LAZY = {
     "encode_image": "images", "float_image_suffix": "images", "is_jpeg": "images", "read_image": "images",
     "read_mask": "images", "write_image": "images", "write_mask": "images",
     "load_mesh": "meshes",
+    "read_normal_map": "normal_maps", "write_normal_map": "normal_maps",
     "MIN_SIGNAL_PIXELS": "reader", "read_capture": "reader", "require_signal": "reader",
     "check_destination": "writer", "write_capture": "writer",
 }
@@ -106,12 +110,13 @@ def __dir__() -> list[str]:
 
 __all__ = [
     "FORMAT_VERSION", "MIN_SIGNAL_PIXELS", "SCENE_FILE", "TRUTH_FILE",
-    "Capture", "CaptureError", "LightSpec", "Truth", "View",
+    "Capture", "CaptureError", "LightSpec", "NormalMap", "Truth", "View",
     "atomic_folder", "atomic_path", "replace_folder", "write_bytes", "write_text",
     "camera_from_json", "camera_to_json", "camera_to_opengl", "dumps_json", "light_from_json",
     "light_to_json",
     "material_from_json", "material_to_json", "rig_from_json", "rig_to_json", "write_json",
     "read_truth", "read_truth_if_present", "truth_to_json", "write_truth",
     "encode_image", "float_image_suffix", "is_jpeg", "read_image", "read_mask", "write_image", "write_mask",
-    "load_mesh", "read_capture", "require_signal", "check_destination", "write_capture",
+    "load_mesh", "read_normal_map", "write_normal_map",
+    "read_capture", "require_signal", "check_destination", "write_capture",
 ]

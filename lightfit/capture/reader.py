@@ -1,5 +1,5 @@
-"""`read_capture`: read and validate a capture folder (``scene.json``, mesh, texture, photos, masks, and
-cameras from ``scene.json`` or a NeRF-style ``transforms.json``)."""
+"""`read_capture`: read and validate a capture folder (``scene.json``, mesh or normal map, texture, photos,
+masks, and cameras from ``scene.json`` or a NeRF-style ``transforms.json``)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 from lightfit.capture.images import decode_image, read_image, read_mask
 from lightfit.capture.meshes import load_mesh, sees_mesh
 from lightfit.capture.nodes import Node, load_json, resolve_inside, show
+from lightfit.capture.normal_maps import read_normal_map
 from lightfit.capture.serialize import camera_from_node, light_from_node, material_from_node
 from lightfit.capture.types import (
     BIT_DEPTHS,
@@ -29,15 +30,15 @@ from lightfit.capture.types import (
 from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
 
-_SCENE_KEYS = ("format_version", "name", "description", "mesh", "texture", "material", "rig", "fit",
-               "shading", "specular_model", "sensor", "images", "cameras")
+_SCENE_KEYS = ("format_version", "name", "description", "mesh", "normal_map", "texture", "material", "rig",
+               "fit", "shading", "specular_model", "sensor", "images", "cameras")
 _TRANSFORMS_INTRINSICS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "cx", "cy", "w", "h")
 MIN_SIGNAL_PIXELS = 16  # a photo needs this many usable pixels above the noise floor (`require_signal`)
 _DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
 def _read_rig_spec(node: Node) -> tuple[tuple[LightSpec, ...], bool, AmbientLight | None]:
-    node.check_keys(("ambient", "lights"))
+    node.check_keys(("ambient", "lights", "per_image"))
     ambient, initial_ambient = True, None
     if node.has("ambient"):
         ambient_node = node["ambient"]
@@ -236,17 +237,25 @@ def read_capture(path: str | os.PathLike) -> Capture:
                             f"{FORMAT_VERSION}")
     name = top["name"].string() if top.has("name") else None
 
+    if top.has("mesh") == top.has("normal_map"):
+        raise top.error("give the geometry as either mesh (a mesh file) or normal_map (per-pixel normals), "
+                        + ("not both" if top.has("mesh") else "found neither"))
     texture = None
+    if top.has("texture") and top.has("normal_map"):
+        raise top["texture"].error("a texture needs a mesh with UVs; a normal_map capture has none")
     if top.has("texture"):
         texture_path, _ = resolve_inside(top["texture"], root)
         texture_label = f"{texture_path} ({label}: texture)"
         pixels, _ = read_image(texture_path, bit_depth=8, label=texture_label, allow_lossy=True)
         texture = srgb_to_linear_np(pixels)
-    mesh_path, _ = resolve_inside(top["mesh"], root)
-    mesh = load_mesh(mesh_path, texture=texture, label=f"{mesh_path} ({label}: mesh)")
+    mesh = None
+    if top.has("mesh"):
+        mesh_path, _ = resolve_inside(top["mesh"], root)
+        mesh = load_mesh(mesh_path, texture=texture, label=f"{mesh_path} ({label}: mesh)")
 
     material = material_from_node(top["material"])
     rig_spec, ambient, initial_ambient = _read_rig_spec(top["rig"])
+    per_image = top["rig"]["per_image"].boolean() if top["rig"].has("per_image") else False
     fit = {"shininess": True, "ks": False, "albedo_scale": False}
     if top.has("fit"):
         fit_node = top["fit"]
@@ -255,6 +264,9 @@ def read_capture(path: str | os.PathLike) -> Capture:
             if fit_node.has(key):
                 fit[key] = fit_node[key].boolean()
     shading = top["shading"].choice(SHADING_MODES) if top.has("shading") else "pixel"
+    if shading == "vertex" and mesh is None:
+        raise top["shading"].error("per-vertex shading needs a mesh; a normal_map capture is shaded per "
+                                   "pixel")
     specular_model = top["specular_model"].choice(SPECULAR_MODELS) if top.has("specular_model") else "phong"
     sensor, noise = _read_sensor(top.get("sensor"))
 
@@ -265,7 +277,21 @@ def read_capture(path: str | os.PathLike) -> Capture:
         views = _read_views_from_transforms(top["cameras"], root, noise)
     else:
         views = _read_views_from_scene(top["images"], root, noise)
+    normal_map = None
+    if mesh is None:
+        if top.has("cameras"):
+            raise top["normal_map"].error("a normal_map capture gives its camera in images[i].camera (the "
+                                          "maps' pixel grid), not in a transforms.json")
+        first = views[0].camera
+        for index, view in enumerate(views[1:], start=1):
+            if not view.camera.same_as(first, atol=1e-6):
+                raise top["images"].items()[index]["camera"].error(
+                    "every image of a normal_map capture must be taken by one camera (the normal map's "
+                    "pixel grid): this camera differs from images[0].camera")
+        normal_map = read_normal_map(top["normal_map"], root, first)
     for index, view in enumerate(views):
+        if mesh is None:
+            continue
         if not sees_mesh(mesh, view.camera):
             where = (f"{label}: images[{index}].camera" if top.has("images")
                      else f"{resolve_inside(top['cameras'], root)[0]}: frames[{index}].transform_matrix")
@@ -275,4 +301,5 @@ def read_capture(path: str | os.PathLike) -> Capture:
     return Capture(root=root, mesh=mesh, material=material, rig_spec=rig_spec, ambient=ambient,
                    initial_ambient=initial_ambient, fit_shininess=fit["shininess"], fit_ks=fit["ks"],
                    fit_albedo_scale=fit["albedo_scale"], shading=shading, specular_model=specular_model,
-                   sensor=sensor, noise=noise, views=tuple(views), name=name)
+                   sensor=sensor, noise=noise, views=tuple(views), name=name, normal_map=normal_map,
+                   per_image_lights=per_image)

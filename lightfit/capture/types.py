@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from lightfit.effects import Effects
+from lightfit.raster import GBuffer, gbuffer_from_normal_map, rasterize
 from lightfit.scene import (
     DEFAULT_AREA_SAMPLES,
     LIGHT_KINDS,
@@ -71,6 +72,32 @@ class View:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class NormalMap:
+    """Geometry as a per-pixel normal map on one camera's pixel grid, instead of a mesh.
+
+    Attributes:
+        camera: the camera the maps are seen by; every image of the capture is taken by it.
+        normals: ``(H, W, 3)`` world-space unit normals pointing outward (zero off the object).
+        mask: ``(H, W)`` bool, True on the object.
+        depth: optional ``(H, W)`` camera-space ``z`` of the surface.
+        position: optional ``(H, W, 3)`` world positions.
+        files: the files' paths relative to the capture folder, by field (``normals``, ``mask``, ...).
+    """
+
+    camera: Camera
+    normals: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray | None = None
+    position: np.ndarray | None = None
+    files: dict = dataclasses.field(default_factory=dict)
+
+    def gbuffer(self) -> GBuffer:
+        """The ``(H, W)`` `GBuffer` of the maps (`lightfit.raster.gbuffer_from_normal_map`)."""
+        return gbuffer_from_normal_map(self.camera, self.normals, self.mask, depth=self.depth,
+                                       position=self.position)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class LightSpec:
     """One light of the rig to fit: its kind, an optional initial guess and, for area lights, the static
     sample grid.
@@ -99,7 +126,7 @@ class Capture:
 
     Attributes:
         root: the folder.
-        mesh: the object, world space (with its texture, if any).
+        mesh: the object, world space (with its texture, if any); ``None`` when the geometry is a normal map.
         material: the known material; ``material.shininess`` is the initial value when it is fitted.
         rig_spec: the lights to fit, in order (kind, optional initial guess).
         ambient: whether the rig has an ambient term to fit.
@@ -112,10 +139,13 @@ class Capture:
             ``read_sigma``).
         views: the photographs, in ``scene.json`` order.
         name: an optional scene name.
+        normal_map: the geometry as a `NormalMap` (``mesh`` is then ``None``), or ``None``.
+        per_image_lights: every image has its own rig of ``rig_spec`` (photometric stereo: one light per
+            photo, material shared) instead of one rig shared by all images (``rig.per_image`` in scene.json).
     """
 
     root: Path
-    mesh: Mesh
+    mesh: Mesh | None
     material: Material
     rig_spec: tuple[LightSpec, ...]
     ambient: bool
@@ -129,6 +159,21 @@ class Capture:
     shading: str = "pixel"
     specular_model: str = "phong"
     name: str | None = None
+    normal_map: NormalMap | None = None
+    per_image_lights: bool = False
+
+    @property
+    def albedo_source(self) -> str:
+        """Where the per-point albedo multiplier comes from (`Mesh.albedo_source`; ``"constant"`` for a
+        normal map)."""
+        return self.mesh.albedo_source if self.mesh is not None else "constant"
+
+    def gbuffer(self, view: View | int) -> GBuffer:
+        """The ``(H, W)`` `GBuffer` a view sees: the mesh rasterized, or the normal map read as it is."""
+        view = self.views[view] if isinstance(view, int) else view
+        if self.normal_map is not None:
+            return self.normal_map.gbuffer()
+        return rasterize(self.mesh, view.camera)
 
     @property
     def rig_kinds(self) -> tuple[str, ...]:
@@ -147,7 +192,11 @@ class Capture:
         return tuple(view.camera for view in self.views)
 
     def scene(self, rig: LightRig) -> Scene:
-        """The scene to render: this capture's mesh and material lit by ``rig``."""
+        """The scene to render: this capture's mesh and material lit by ``rig`` (mesh captures only; shade
+        `gbuffer` for a normal map)."""
+        if self.mesh is None:
+            raise CaptureError(f"{self.root / SCENE_FILE}: a normal-map capture has no mesh to make a scene "
+                               "of; shade capture.gbuffer(view) instead")
         if rig.kinds != self.rig_kinds:
             raise CaptureError(f"{self.root / SCENE_FILE}: rig: the capture fits lights {self.rig_kinds}, "
                                f"got a rig of {rig.kinds}")
@@ -163,7 +212,7 @@ class Capture:
         ks = np.asarray(self.material.ks)
         return Effects(light_kinds=self.rig_kinds, ambient=bool(self.ambient and np.any(ka > 0)),
                        specular=bool(self.fit_ks or np.any(ks > 0)), specular_model=self.specular_model,
-                       shading=self.shading, albedo=self.mesh.albedo_source)
+                       shading=self.shading, albedo=self.albedo_source)
 
     def linear_pixels(self, view: View | int) -> np.ndarray:
         """A view's pixels as linear sensor values ``(H, W, 3)`` float32: sRGB decoded when the file is sRGB.

@@ -13,6 +13,7 @@ import numpy as np
 from lightfit.capture.atomic import atomic_folder
 from lightfit.capture.images import float_image_suffix, write_image, write_mask
 from lightfit.capture.nodes import Node, resolve_inside
+from lightfit.capture.normal_maps import write_normal_map
 from lightfit.capture.serialize import (
     camera_to_json,
     camera_to_opengl,
@@ -32,13 +33,15 @@ from lightfit.capture.types import (
     TRUTH_FILE,
     CaptureError,
     LightSpec,
+    NormalMap,
     Truth,
 )
 from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera, LightRig, Material
 from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np
 
 
-def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None) -> dict:
+def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None,
+                   per_image: bool = False) -> dict:
     lights = []
     for spec in specs:
         entry: dict[str, Any] = {"kind": spec.kind}
@@ -54,7 +57,10 @@ def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: A
     ambient_json: Any = bool(ambient)
     if ambient and initial_ambient is not None:
         ambient_json = {"init": {"intensity": floats(initial_ambient.intensity)}}
-    return {"ambient": ambient_json, "lights": lights}
+    out = {"ambient": ambient_json, "lights": lights}
+    if per_image:
+        out["per_image"] = True
+    return out
 
 
 def _rig_specs(rig_kinds, initial_rig: LightRig | None, rig_spec, area_samples: int) -> tuple[LightSpec, ...]:
@@ -112,7 +118,8 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                   fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
                   cameras_format: str = "scene", mesh_file: str = "mesh.ply", name: str | None = None,
                   truth: Truth | None = None, float_suffix: str | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, normal_map: NormalMap | None = None,
+                  per_image_lights: bool = False) -> Path:
     """Write a capture folder (format_version 1); the whole folder appears at once (written to a temporary
     sibling folder, then renamed).
 
@@ -120,7 +127,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         path: the folder to create. It must not exist, or be empty, or (with ``overwrite``) be a capture
             folder.
         mesh: a ``trimesh.Trimesh``, written to ``mesh_file`` (binary PLY by default, with vertex normals and
-            UVs).
+            UVs); ``None`` with ``normal_map``.
         material: the known material (``shininess`` is the fit's initial value when it is fitted).
         cameras: one OpenCV camera per image.
         images: ``(H, W, 3)`` RGB stored values: ``uint8``/``uint16`` codes, or floats in ``[0, 1]`` (encoded
@@ -147,6 +154,9 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         truth: optional `Truth`, written as ``truth.json``.
         float_suffix: suffix of float images (default `float_image_suffix`).
         overwrite: replace an existing capture folder.
+        normal_map: the geometry as a `NormalMap` instead of a mesh (written under ``geometry/``); every
+            camera must be the normal map's.
+        per_image_lights: each image has its own rig of this spec (``rig.per_image``: photometric stereo).
 
     Returns:
         The folder's path.
@@ -180,25 +190,33 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         if np.shape(image) != (camera.height, camera.width, 3):
             raise CaptureError(f"write_capture: images[{index}] has shape {np.shape(image)}, its camera "
                                f"needs ({camera.height}, {camera.width}, 3)")
+    if (mesh is None) == (normal_map is None):
+        raise CaptureError("write_capture: give the geometry as a mesh or a normal_map (one of the two)")
+    if normal_map is not None:
+        if texture is not None or shading != "pixel":
+            raise CaptureError("write_capture: a normal_map capture has no texture and is shaded per pixel")
+        if cameras_format != "scene":
+            raise CaptureError("write_capture: a normal_map capture keeps its camera in scene.json")
+        if not all(camera.same_as(normal_map.camera, atol=1e-6) for camera in cameras):
+            raise CaptureError("write_capture: every camera of a normal_map capture must be its camera")
     check_destination(root, overwrite=overwrite)
     with atomic_folder(root) as staging:
         _write_capture_files(staging, mesh=mesh, material=material, cameras=cameras, images=images,
                              masks=masks,
-                             rig=_rig_spec_json(specs, ambient, initial_ambient), sensor=sensor,
+                             rig=_rig_spec_json(specs, ambient, initial_ambient, per_image_lights),
+                             sensor=sensor,
                              noise=noise, texture=texture,
                              fit={"shininess": bool(fit_shininess), "ks": bool(fit_ks),
                                   "albedo_scale": bool(fit_albedo_scale)},
                              shading=shading, specular_model=specular_model, cameras_format=cameras_format,
                              mesh_file=mesh_file, name=name, truth=truth,
-                             suffix=_image_suffix(noise.bit_depth, float_suffix))
+                             suffix=_image_suffix(noise.bit_depth, float_suffix), normal_map=normal_map)
     return root
 
 
 
 
-def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
-                         texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
-                         suffix) -> None:
+def _write_mesh(root: Path, mesh, mesh_file: str, texture) -> None:
     import trimesh
 
     mesh_path, _ = resolve_inside(Node(mesh_file, "mesh", "write_capture"), root)
@@ -211,10 +229,19 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
         mesh_path.write_bytes(data)
     else:
         mesh.export(str(mesh_path))
+
+
+def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
+                         texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
+                         suffix, normal_map=None) -> None:
     scene: dict[str, Any] = {"format_version": FORMAT_VERSION}
     if name is not None:
         scene["name"] = name
-    scene["mesh"] = mesh_file
+    if normal_map is not None:
+        scene["normal_map"] = write_normal_map(root, normal_map)
+    else:
+        _write_mesh(root, mesh, mesh_file, texture)
+        scene["mesh"] = mesh_file
     if texture is not None:
         write_image(root / "texture.png", linear_to_srgb_np(np.clip(texture, 0.0, 1.0)), bit_depth=8)
         scene["texture"] = "texture.png"

@@ -25,9 +25,7 @@ def usable_pixel_counts(capture) -> list[int]:
     """Per view: pixels a fit would use (covered by the mesh, inside the mask, not saturated)."""
     import numpy as np
 
-    from lightfit.raster import rasterize
-
-    return [int(np.count_nonzero(np.asarray(rasterize(capture.mesh, view.camera).mask, bool) & view.usable))
+    return [int(np.count_nonzero(np.asarray(capture.gbuffer(view).mask, bool) & view.usable))
             for view in capture.views]
 
 

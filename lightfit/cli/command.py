@@ -13,12 +13,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from lightfit.cli import check, demo, fit, render
+from lightfit.cli import check, demo, fit, importer, render
 from lightfit.cli.common import Parser, compilation_cache, precision
 from lightfit.cli.console import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, PROG, Console, UsageError
 from lightfit.cli.version import VersionAction
 
-SUBCOMMANDS = (fit, render, check, demo)
+SUBCOMMANDS = (fit, render, check, demo, importer)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +43,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except SystemExit as exit_:  # --help, --version
             return int(exit_.code or 0) if not isinstance(exit_.code, str) else EXIT_INPUT
         if args.command is None:
-            raise UsageError(f"expected a command: fit, render, check or demo (see {PROG} --help)")
+            raise UsageError(f"expected a command: fit, render, check, demo or import (see {PROG} --help)")
         console = Console(quiet=args.quiet, debug=args.debug, json_lines=getattr(args, "json", False))
         compilation_cache(args)
         with precision(getattr(args, "precision", None)):

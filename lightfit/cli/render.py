@@ -86,15 +86,14 @@ def run(args, console: Console) -> int:
 
     from lightfit.capture import float_image_suffix, read_capture, write_image
     from lightfit.effects import Effects
-    from lightfit.render import render
-    from lightfit.scene import Scene
+    from lightfit.render import render_gbuffer
 
     out: Path = args.out
     prepare_out(out)
     capture = read_capture(args.dir)
     rig, material, which = lighting(capture, args)
-    scene = Scene(capture.mesh, material, rig=rig)
-    effects = Effects.of(scene, shading=capture.shading, specular_model=capture.specular_model)
+    effects = Effects.of_lighting(rig, material, albedo=capture.albedo_source, shading=capture.shading,
+                                  specular_model=capture.specular_model)
     bit_depth = capture.noise.bit_depth
 
     def suffix(view) -> str:  # the photo's own format where this OpenCV can write it
@@ -111,7 +110,7 @@ def run(args, console: Console) -> int:
     with console.progress(len(targets), "rendering") as progress:
         for view, target in zip(capture.views, targets, strict=True):
             progress.step(f"rendering {view.name}")
-            image = np.asarray(render(scene, view.camera, sensor=capture.sensor, effects=effects))
+            image = np.asarray(render_gbuffer(capture.gbuffer(view), rig, material, capture.sensor, effects))
             write_image(target, image.astype(np.float32), bit_depth=bit_depth)
             progress.advance()
     console.out(f"rendered {len(targets)} view(s) of {args.dir} with {which} to {out}: "
