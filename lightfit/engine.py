@@ -53,7 +53,14 @@ from lightfit import init as initial
 from lightfit.numerics import safe_divide
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters, Parameterization, natural_units
-from lightfit.problem import Problem, model_values, residuals, residuals_and_jacobian, whiten
+from lightfit.problem import (
+    Problem,
+    model_values,
+    residuals,
+    residuals_and_jacobian,
+    robust_weight,
+    whiten,
+)
 from lightfit.result import status_index
 from lightfit.scene import LightRig, Material
 from lightfit.sensor import NoiseModel
@@ -124,8 +131,9 @@ class EngineOutput(eqx.Module):
         covariance: ``(p, p)`` of the local parameters (scaled by the reduced chi-square without a noise
             model).
         singular_values: ``(p,)`` of the column-equilibrated whitened Jacobian; unconstrained: ``(p,)`` bool.
-        chi2: of the (robustified) whitened residuals; chi2_plain: without the robust loss; ndata: residuals
-            that count; misfit: the misfit ratio at the solution (see the module docstring).
+        chi2: of the plain whitened residuals (also under a robust loss, whose covariance is then the
+            sandwich estimate, `sandwich_covariance`); chi2_plain: the same; ndata: residuals that count;
+            misfit: the misfit ratio at the solution (see the module docstring).
         status: optimistix result index of the final solve; steps: solver steps over every solve; starts:
             how many starts were solved.
         lit_fraction: ``(K,)`` per light, the fraction of pixels that face it; chi2_off: ``(K,)`` chi-square
@@ -326,6 +334,21 @@ def covariance_from_jacobian(jacobian: jnp.ndarray, scale) -> tuple:
     return matrix, jnp.where(finite, s, 0.0), unconstrained
 
 
+def sandwich_covariance(r: jnp.ndarray, jacobian: jnp.ndarray, options: FitOptions):
+    """The robust (M-estimator) covariance ``H^-1 M H^-1`` from plain whitened residuals ``(N,)`` and their
+    Jacobian ``(N, p)``: ``H = J^T W J`` with the IRLS weights ``W = psi(r) / r`` of ``options.robust``
+    (the Gauss-Newton Hessian of the robust cost), ``M = sum_i psi(r_i)^2 J_i^T J_i`` (the scores' outer
+    products). It needs no noise scale: for Gaussian noise without outliers it is ``sigma^2 (J^T J)^-1``.
+    Singular values and the not-constrained mask are those of ``sqrt(W) J`` (`covariance_from_jacobian`)."""
+    weight = robust_weight(r, options.robust, options.robust_scale)
+    finite = jnp.all(jnp.isfinite(jacobian)) & jnp.all(jnp.isfinite(r))
+    jacobian = jnp.where(finite, jacobian, 0.0)
+    bread_inverse, singular_values, unconstrained = covariance_from_jacobian(
+        jnp.sqrt(weight)[:, None] * jacobian, 1.0)
+    score = (weight * jnp.where(finite, r, 0.0))[:, None] * jacobian
+    return bread_inverse @ (score.T @ score) @ bread_inverse, singular_values, unconstrained
+
+
 def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
                     options: FitOptions):
     """Numbers at a solution (re-anchored there): see `EngineOutput`."""
@@ -334,10 +357,16 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
     r, jacobian = residuals_and_jacobian(param.zeros(), problem, param, options.robust, options.robust_scale)
     ndata = 3 * jnp.sum(problem.valid)
     nfree = jnp.maximum(ndata - free.size, 1)
-    chi2 = jnp.sum(r ** 2)
-    finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(jacobian))
-    scale = 1.0 if problem.noise_known else chi2 / nfree
-    covariance, singular_values, unconstrained = covariance_from_jacobian(jacobian, scale)
+    if options.robust is None:
+        chi2 = jnp.sum(r ** 2)
+        finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(jacobian))
+        scale = 1.0 if problem.noise_known else chi2 / nfree
+        covariance, singular_values, unconstrained = covariance_from_jacobian(jacobian, scale)
+    else:  # chi2 of the plain whitened residuals; the M-estimator's sandwich covariance
+        plain_r, plain_jacobian = residuals_and_jacobian(param.zeros(), problem, param, None, 0.0)
+        chi2 = jnp.sum(plain_r ** 2)
+        finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(plain_jacobian))
+        covariance, singular_values, unconstrained = sandwich_covariance(plain_r, plain_jacobian, options)
     values, factor = natural_units(rig, material, free, problem.length_scale)
     # Each light alone, to switch it off: the image is linear in the lights.
     images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects)

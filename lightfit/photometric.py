@@ -49,6 +49,8 @@ from lightfit.scene import DirectionalLight, InvalidSceneError, Material
 from lightfit.shading import shade_light
 
 ROBUST_LOSSES = (None, "huber")
+# Largest LM step per parameter: tangent angles (rad) and log intensities.
+_STEP_BOUND = jnp.array([0.2, 0.2, 1.0, 1.0, 1.0])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +73,8 @@ class PerImageOptions:
 
     def __post_init__(self):
         if self.robust not in ROBUST_LOSSES:
-            raise InvalidSceneError(f"per-image fit: robust must be one of {ROBUST_LOSSES}, got {self.robust!r}")
+            raise InvalidSceneError(f"per-image fit: robust must be one of {ROBUST_LOSSES}, "
+                                    f"got {self.robust!r}")
         if self.irls_rounds < 1 or self.max_steps < 1 or not self.robust_scale > 0:
             raise InvalidSceneError("per-image fit: irls_rounds, max_steps >= 1 and robust_scale > 0 needed")
 
@@ -212,15 +215,18 @@ def _solve(anchor: _Anchor, observed, weights, robust_w, gbuffer: GBuffer, effec
         r, jt, jp = _linearize(theta, phi, anchor, observed, weights, gbuffer, effects)
         A, B, C, g_t, g_p = _normal_equations(r, jt, jp, robust_w)
         d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, lam)
+        # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks or n): far starts stay in range
+        d_theta = jnp.clip(d_theta, -_STEP_BOUND, _STEP_BOUND)
+        d_phi = jnp.clip(d_phi, -1.0, 1.0)
         new_theta, new_phi = theta + d_theta, phi + d_phi
         new_cost = cost_of(new_theta, new_phi)
         better = jnp.isfinite(new_cost) & (new_cost < cost)
-        done = better & (cost - new_cost < options.rtol * cost)
+        # converged: the step changes the cost by less than rtol (taken or not: float round-off)
+        done = jnp.isfinite(new_cost) & (jnp.abs(cost - new_cost) <= options.rtol * cost)
         theta = jnp.where(better, new_theta, theta)
         phi = jnp.where(better, new_phi, phi)
         lam = jnp.where(better, jnp.maximum(lam / 3.0, 1e-9), lam * 4.0)
-        done = done | (lam > 1e10)
-        return theta, phi, lam, jnp.where(better, new_cost, cost), step + 1, done
+        return theta, phi, lam, jnp.where(better, new_cost, cost), step + 1, done | (lam > 1e10)
 
     state = (theta0, phi0, jnp.asarray(1e-3, dtype), cost_of(theta0, phi0), jnp.array(0), jnp.array(False))
     theta, phi, lam, _, steps, done = jax.lax.while_loop(cond, body, state)
@@ -308,7 +314,8 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
         observed: ``(K, P, 3)`` linear sensor values (exposure folded in).
         weights: ``(K, P, 3)`` inverse noise standard deviations (1 without a noise model), 0 for pixels
             left out (saturated, masked, padding).
-        material: ``kd`` held (gauge); ``ks`` and ``shininess`` the initial specular when ``effects.specular``.
+        material: ``kd`` held (gauge); ``ks`` and ``shininess`` the initial specular when
+            ``effects.specular``.
         effects: one directional light; ``specular`` and ``specular_model`` say which lobe is fitted.
         noise_known: the weights whiten by a calibrated noise model (robust scale 1 then).
         initial: optional ``(directions (K, 3), intensities (K, 3))``; default `initial_lights`.
@@ -319,8 +326,9 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
                                 f"per-pixel shading; got {effects}")
     observed = jnp.asarray(observed)
     weights = jnp.asarray(weights, observed.dtype)
-    if observed.ndim != 3 or observed.shape[1:] != (gbuffer.mask.shape[0], 3) or weights.shape != observed.shape:
-        raise InvalidSceneError(f"per-image fit: observed and weights must be (K, {gbuffer.mask.shape[0]}, 3), "
+    pixels = gbuffer.mask.shape[0]
+    if observed.ndim != 3 or observed.shape[1:] != (pixels, 3) or weights.shape != observed.shape:
+        raise InvalidSceneError(f"per-image fit: observed and weights must be (K, {pixels}, 3), "
                                 f"got {observed.shape} and {weights.shape}")
     valid = (weights > 0) & gbuffer.mask[None, :, None]
     if initial is None:
@@ -342,8 +350,8 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
         steps += int(taken)
         converged &= bool(done)
         directions, intensities, mat = jax.vmap(
-            lambda t, d, e: _unpack(t, phi, d, e, anchor.material, effects.specular))(theta, anchor.direction,
-                                                                                      anchor.intensity)
+            functools.partial(_unpack, phi=phi, material=anchor.material, specular=effects.specular))(
+            theta, anchor_dir=anchor.direction, anchor_int=anchor.intensity)
         anchor = _Anchor(directions, intensities, jax.tree_util.tree_map(lambda x: x[0], mat))
     chi2, covariance = _assess(anchor, observed, weights, robust_w, gbuffer, effects)
     covariance = np.asarray(covariance, np.float64)

@@ -308,6 +308,15 @@ def _robust_factor(r: jnp.ndarray, loss: str, scale: float) -> jnp.ndarray:
     return jnp.where(small, 1.0, jnp.sqrt(jnp.log1p(safe * safe)) / safe)
 
 
+def robust_weight(r: jnp.ndarray, loss: str, scale: float) -> jnp.ndarray:
+    """The IRLS weight ``psi(r) / r`` of the robust loss at whitened residuals ``r`` (1 in the quadratic
+    region): Huber ``min(1, scale / |r|)``, Cauchy ``1 / (1 + (r / scale)^2)``."""
+    z = jnp.abs(r) / scale
+    if loss == "huber":
+        return jnp.where(z <= 1.0, 1.0, 1.0 / jnp.maximum(z, 1.0))
+    return 1.0 / (1.0 + z * z)
+
+
 def model_values(problem: Problem, rig: LightRig, material: Material) -> jnp.ndarray:
     """Predicted linear sensor values ``(P, 3)`` (before clipping: clipped pixels are not in the problem)."""
     return problem.exposure * shade(problem.gbuffer, rig, material, problem.effects)

@@ -1,0 +1,165 @@
+"""Real photographs: the DiLiGenT ``ball`` (32 images, /work/shared/data/diligent_ball or ``--data``).
+
+Imports the DiLiGenT folder into a capture (``lightfit import diligent``), fits one directional light per
+image with the shared Blinn-Phong material (`lightfit.photometric.fit_capture_per_image`: Huber IRLS, every
+``--stride``-th mask pixel, 1-pixel silhouette band left out), and in the same run the plain Lambertian
+least-squares baseline (per image and channel ``y = n . b`` on the ground-truth normals, the brightest 5% and
+darkest 30% of the image's pixels left out). Per image: the direction error against the calibrated lights
+(degrees) and the relative RGB intensity error ``|s * E - E_true| / |E_true|`` after one global scale per
+color channel ``s`` (the albedo's color, which no photo separates from the lights' color). No rotation is
+fitted to the calibrated lights; the floor analysis beside the figures reports what remains after the single
+best rotation (a global rotation of all lights is not identifiable from Lambertian shading, so part of the
+error is the dataset's own normal map against its light frame).
+
+    python benchmarks/real_diligent.py [--data DIR] [--stride 8]
+
+Writes ``benchmarks/results/real_diligent_cpu.{csv,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from lightfit.capture import read_capture, read_truth
+from lightfit.capture.diligent import import_diligent, per_image_truth
+from lightfit.photometric import PerImageOptions, fit_capture_per_image
+
+RESULTS = Path(__file__).parent / "results"
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "diligent_ball"
+
+
+def angle_deg(a, b):
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+def intensity_errors(estimated, true):
+    """Relative RGB error per image after the least-squares global scale per channel."""
+    scale = np.sum(estimated * true, axis=0) / np.sum(estimated * estimated, axis=0)
+    return np.linalg.norm(scale * estimated - true, axis=1) / np.linalg.norm(true, axis=1)
+
+
+def best_rotation_residual(estimated, true):
+    """Mean angle (deg) left after the single rotation that best maps ``estimated`` onto ``true``."""
+    u, _, vt = np.linalg.svd(true.T @ estimated)
+    rotation = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return float(np.mean(angle_deg(estimated @ rotation.T, true)))
+
+
+def lambertian_baseline(capture):
+    """Plain least squares per image on every mask pixel but the brightest 5% and darkest 30%."""
+    mask = capture.normal_map.mask
+    normals = capture.normal_map.normals[mask]
+    directions, intensities = [], []
+    for view in capture.views:
+        y = capture.linear_pixels(view)[mask].astype(np.float64)
+        gray = y.mean(axis=1)
+        low, high = np.quantile(gray, [0.30, 0.95])
+        keep = (gray > low) & (gray < high)
+        b = np.linalg.lstsq(normals[keep], y[keep], rcond=None)[0]
+        total = b.sum(axis=1)
+        directions.append(total / np.linalg.norm(total))
+        intensities.append(np.linalg.norm(b, axis=0))
+    return np.array(directions), np.array(intensities)
+
+
+def summary(errors):
+    return dict(mean=float(np.mean(errors)), median=float(np.median(errors)),
+                p90=float(np.quantile(errors, 0.9)),
+                max=float(np.max(errors)))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--stride", type=int, default=8, help="keep every STRIDE-th mask pixel")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        import_diligent(args.data, Path(tmp) / "ball")
+        capture = read_capture(Path(tmp) / "ball")
+        truth = per_image_truth(read_truth(Path(tmp) / "ball" / "truth.json"))
+        read_s = time.perf_counter() - started
+    true_dir = np.array([np.asarray(light.direction) for light in truth])
+    true_int = np.array([np.asarray(light.intensity) for light in truth])
+
+    started = time.perf_counter()
+    base_dir, base_int = lambertian_baseline(capture)
+    base_s = time.perf_counter() - started
+
+    options = PerImageOptions()
+    started = time.perf_counter()
+    first = fit_capture_per_image(capture, options=options, pixel_stride=args.stride)
+    first_s = time.perf_counter() - started
+    started = time.perf_counter()
+    result = fit_capture_per_image(capture, options=options, pixel_stride=args.stride)
+    steady_s = time.perf_counter() - started
+    assert np.allclose(first.directions, result.directions)
+
+    rows = []
+    fit_dir_err = angle_deg(result.directions, true_dir)
+    fit_int_err = intensity_errors(result.intensities, true_int)
+    base_dir_err = angle_deg(base_dir, true_dir)
+    base_int_err = intensity_errors(base_int, true_int)
+    for k in range(len(capture.views)):
+        rows.append(dict(image=k, name=read_names(args.data)[k], fit_dir_deg=fit_dir_err[k],
+                         fit_dir_std_deg=result.direction_std_deg[k], fit_int_rel=fit_int_err[k],
+                         base_dir_deg=base_dir_err[k], base_int_rel=base_int_err[k]))
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "real_diligent_cpu.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.5f}" if isinstance(v, float) else v) for k, v in row.items()})
+    figures = {"lightfit (Blinn-Phong, Huber)": (fit_dir_err, fit_int_err, result.directions),
+               "plain Lambertian LS baseline": (base_dir_err, base_int_err, base_dir)}
+    pixels = result.ndata // (3 * len(capture.views))
+    lines = [
+        "# DiLiGenT ball, 32 real images: per-image lights, shared material",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
+        f"jax {jax.__version__}; {pixels} pixels per image (every {args.stride}th mask pixel, 1-px "
+        "silhouette band out), float32.",
+        f"Fit: first call {first_s:.1f} s (compilation included), steady state {steady_s:.1f} s "
+        f"({result.steps} LM steps over {options.irls_rounds} IRLS rounds, converged: {result.converged}); "
+        f"baseline {base_s:.2f} s; import + read {read_s:.1f} s.",
+        f"Shared material: ks scale {result.ks_scale:.3g} x 0.1, Blinn n = {result.shininess:.0f}; robust "
+        f"scale sigma = {result.sigma:.3g} (linear units); plain chi2 = {result.chi2:.4g} over "
+        f"{result.ndata} residuals.",
+        "",
+        "| method | dir mean (deg) | dir median | dir max | int median (%) | int p90 (%) | int max (%) "
+        "| dir after best rotation (deg) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, (d_err, i_err, directions) in figures.items():
+        d, i = summary(d_err), summary(i_err)
+        lines.append(f"| {name} | {d['mean']:.3f} | {d['median']:.3f} | {d['max']:.3f} | "
+                     f"{100 * i['median']:.2f} | {100 * i['p90']:.2f} | {100 * i['max']:.2f} | "
+                     f"{best_rotation_residual(directions, true_dir):.3f} |")
+    lines += ["", "Targets: mean direction error <= 1.05 deg, intensity error <= 1.0% median and <= 2.5% at "
+              "the "
+              "90th percentile, below the baseline; fit <= 30 s on the 2-core CPU.",
+              "Intensity error: after one least-squares scale per color channel (the albedo's color).",
+              f"Median reported direction standard error: {np.median(result.direction_std_deg):.3f} deg "
+              "(sandwich estimate; the errors above are dominated by model and calibration misfit, not "
+              "noise)."]
+    (args.out / "real_diligent_cpu.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))  # noqa: T201
+
+
+def read_names(data: Path) -> list[str]:
+    return [line.strip() for line in (data / "filenames.txt").read_text().splitlines() if line.strip()]
+
+
+if __name__ == "__main__":
+    main()
