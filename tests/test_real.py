@@ -114,7 +114,7 @@ def test_normal_map_capture_round_trip_and_validation(tmp_path):
 
     original = (root / "scene.json").read_text()
     broken(lambda s: s.update(mesh="mesh.ply"), "either mesh .* or normal_map .*not both")
-    broken(lambda s: s.pop("normal_map"), "found neither")
+    broken(lambda s: s.pop("normal_map"), "mesh: required field is missing")
     broken(lambda s: s["normal_map"].update(normals="geometry/missing.npy"),
            r"missing\.npy.*normal_map\.normals.*file not found")
     broken(lambda s: s["normal_map"].update(colour="x"), r"normal_map\.colour: unknown field")

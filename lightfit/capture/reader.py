@@ -237,9 +237,11 @@ def read_capture(path: str | os.PathLike) -> Capture:
                             f"{FORMAT_VERSION}")
     name = top["name"].string() if top.has("name") else None
 
-    if top.has("mesh") == top.has("normal_map"):
+    if top.has("mesh") and top.has("normal_map"):
         raise top.error("give the geometry as either mesh (a mesh file) or normal_map (per-pixel normals), "
-                        + ("not both" if top.has("mesh") else "found neither"))
+                        "not both")
+    if not top.has("normal_map"):
+        top["mesh"]  # noqa: B018 -- raises "mesh: required field is missing"
     texture = None
     if top.has("texture") and top.has("normal_map"):
         raise top["texture"].error("a texture needs a mesh with UVs; a normal_map capture has none")
