@@ -11,8 +11,16 @@ from lightfit.geometry import angle_between_deg
 from lightfit.numerics import safe_norm, safe_normalize, safe_pow
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters, Parameterization
+from lightfit.photometric import PerImageOptions, PerImageResult, fit_capture_per_image, fit_per_image_lights
 from lightfit.problem import Observation, Problem, build_problem
-from lightfit.raster import GBuffer, Surface, concatenate_gbuffers, rasterize
+from lightfit.raster import (
+    GBuffer,
+    Surface,
+    concatenate_gbuffers,
+    gbuffer_from_normal_map,
+    rasterize,
+    silhouette_band,
+)
 from lightfit.render import render, render_gbuffer
 from lightfit.report import fit_report, result_to_json
 from lightfit.result import FitResult
@@ -45,5 +53,7 @@ __all__ = [
     "fit_problem", "fit_report", "intrinsics", "linear_to_srgb", "prepare", "rasterize", "render",
     "render_gbuffer", "result_to_json", "safe_norm", "safe_normalize", "safe_pow", "shade", "shade_light",
     "shade_surface", "solve_rig", "srgb_to_linear",
+    "PerImageOptions", "PerImageResult", "fit_capture_per_image", "fit_per_image_lights",
+    "gbuffer_from_normal_map", "silhouette_band",
     "traced_primitives", "traced_terms", "__version__",
 ]

@@ -177,7 +177,7 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
         stacked = jax.tree_util.tree_map(lambda x: jnp.expand_dims(x, 0), padded[0])
     else:
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
-    out = jax.device_get(fit_on_devices(stacked, free, options, devices))
+    out = jax.device_get(fit_on_devices(stacked, free, options.for_engine(), devices))
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
     return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
 
@@ -370,6 +370,11 @@ def capture_observations(capture) -> list[Observation]:
 
 def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     """The problems and per-member settings of one capture (one shared rig, or one per image)."""
+    if capture.per_image_lights and not per_image:
+        raise InvalidSceneError(
+            f"{capture.root}: rig.per_image: every image has its own light; fit it with "
+            "lightfit.photometric.fit_capture_per_image (shared material), or per_image=True / --per-image "
+            "(independent fits)")
     settings = capture_settings(capture, kinds)
     effects, free, held = prepare(capture.mesh, capture.material, **settings)
     noise = capture_noise(capture)

@@ -93,6 +93,11 @@ class FitOptions:
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
 
+    def for_engine(self) -> FitOptions:
+        """These options with the host-only ``edge_band`` (used when pixels are gathered, never on the
+        device) at its default, so that it is not part of the compiled program's key."""
+        return dataclasses.replace(self, edge_band=FitOptions.edge_band)
+
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64
         rtol = self.rtol if self.rtol is not None else (1e-8 if double else 1e-5)

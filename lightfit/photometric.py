@@ -50,7 +50,7 @@ from lightfit.shading import shade_light
 
 ROBUST_LOSSES = (None, "huber")
 # Largest LM step per parameter: tangent angles (rad) and log intensities.
-_STEP_BOUND = jnp.array([0.2, 0.2, 1.0, 1.0, 1.0])
+_STEP_BOUND = np.array([0.2, 0.2, 1.0, 1.0, 1.0])  # NumPy: nothing runs on the device at import
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +216,8 @@ def _solve(anchor: _Anchor, observed, weights, robust_w, gbuffer: GBuffer, effec
         A, B, C, g_t, g_p = _normal_equations(r, jt, jp, robust_w)
         d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, lam)
         # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks or n): far starts stay in range
-        d_theta = jnp.clip(d_theta, -_STEP_BOUND, _STEP_BOUND)
+        bound = jnp.asarray(_STEP_BOUND, d_theta.dtype)
+        d_theta = jnp.clip(d_theta, -bound, bound)
         d_phi = jnp.clip(d_phi, -1.0, 1.0)
         new_theta, new_phi = theta + d_theta, phi + d_phi
         new_cost = cost_of(new_theta, new_phi)

@@ -255,3 +255,53 @@ def test_diligent_ball_imports(tmp_path):
     lit = capture.normal_map.normals[capture.normal_map.mask] @ np.asarray(truth[0].direction)
     bright = capture.linear_pixels(0)[capture.normal_map.mask].mean(axis=1)
     assert np.corrcoef(np.maximum(lit, 0), bright)[0, 1] > 0.9  # frames agree: shading follows n . l
+
+
+def test_default_edge_band_removes_the_bias_of_mixed_silhouette_pixels(icosphere):
+    """A pixel-filtered photo (4 x 4 supersampled, box filter): the silhouette pixels mix object and black
+    background. Measured: with them 1.97 deg off and reduced chi-square 9.1; with the default 1-px band out
+    0.10 deg and 1.03 (64 px, 0.5% noise)."""
+    mesh = icosphere(subdivisions=4)
+    size, ss = 48, 4
+    material = lf.Material(ka=1.0, kd=0.7, ks=0.0)
+    true = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
+    rig = lf.LightRig([lf.DirectionalLight(true, 0.9)], lf.AmbientLight(0.05))
+    camera = lf.Camera.look_at((0, 0, 3.0), width=size, height=size, fov_y_degrees=45)
+    fine = lf.Camera.look_at((0, 0, 3.0), width=size * ss, height=size * ss, fov_y_degrees=45)
+    filtered = np.asarray(lf.render(lf.Scene(mesh, material, rig=rig), fine)).reshape(
+        size, ss, size, ss, 3).mean(axis=(1, 3))  # pixel (u, v) = the mean over its ss x ss sub-pixels
+    sigma = 0.005
+    photo = np.clip(filtered + np.random.default_rng(0).normal(0, sigma, filtered.shape), 0, 1)
+    noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
+    errors = {}
+    for band in (0, 1):
+        result = lf.fit_observations(mesh, material, [Observation(camera, photo.astype(np.float32))],
+                                     kinds=("directional",), noise=noise,
+                                     options=lf.FitOptions(edge_band=band))
+        direction = np.asarray(result.rig.lights[0].direction)
+        errors[band] = np.degrees(np.arccos(np.clip(direction @ true / np.linalg.norm(direction), -1, 1)))
+        if band == 1:
+            assert result.reduced_chi2 < 1.2
+    assert errors[1] < 0.3 and errors[0] > 4 * errors[1], errors
+
+
+def test_normal_map_capture_fits_through_the_engine(tmp_path):
+    # the structure and pixel bucket of the test above (directional + ambient, 1025-1280 pixels): no new
+    # compilation of the engine's program
+    camera = ortho_camera(48, scale=19.5)
+    normals, mask = sphere_normal_map(camera)
+    true = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+    effects = lf.Effects(light_kinds=("directional",), ambient=True)
+    gbuffer = gbuffer_from_normal_map(camera, normals, mask)
+    image = np.asarray(lf.shade(gbuffer, lf.LightRig([lf.DirectionalLight(true, 0.8)], lf.AmbientLight(0.05)),
+                                lf.Material(ka=1.0, kd=0.9), effects))
+    sigma = 0.004
+    photo = np.clip(image + np.random.default_rng(1).normal(0, sigma, image.shape), 0, 1)
+    root = write_capture(tmp_path / "nm", mesh=None, normal_map=NormalMap(camera, normals, mask),
+                         material=lf.Material(ka=1.0, kd=0.9), cameras=[camera], images=[photo],
+                         rig_kinds=["directional"], ambient=True, sensor=lf.Sensor(srgb=False),
+                         noise=lf.NoiseModel(read_sigma=sigma, bit_depth=16, srgb=False))
+    result = lf.fit(read_capture(root))
+    direction = np.asarray(result.rig.lights[0].direction)
+    error = np.degrees(np.arccos(np.clip(direction @ true, -1, 1)))
+    assert result.success and error < 0.1 and 0.8 < result.reduced_chi2 < 1.2
