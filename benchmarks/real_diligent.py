@@ -48,6 +48,12 @@ def intensity_errors(estimated, true):
     return np.linalg.norm(scale * estimated - true, axis=1) / np.linalg.norm(true, axis=1)
 
 
+def pooled_channel_errors(estimated, true):
+    """``|s_c E_kc - E_true,kc| / E_true,kc`` for every image and channel (the same per-channel scale)."""
+    scale = np.sum(estimated * true, axis=0) / np.sum(estimated * estimated, axis=0)
+    return (np.abs(scale * estimated - true) / true).reshape(-1)
+
+
 def best_rotation_residual(estimated, true):
     """Mean angle (deg) left after the single rotation that best maps ``estimated`` onto ``true``."""
     u, _, vt = np.linalg.svd(true.T @ estimated)
@@ -121,8 +127,10 @@ def main():
         writer.writeheader()
         for row in rows:
             writer.writerow({k: (f"{v:.5f}" if isinstance(v, float) else v) for k, v in row.items()})
-    figures = {"lightfit (Blinn-Phong, Huber)": (fit_dir_err, fit_int_err, result.directions),
-               "plain Lambertian LS baseline": (base_dir_err, base_int_err, base_dir)}
+    figures = {"lightfit (Blinn-Phong, Huber)": (fit_dir_err, fit_int_err, result.directions,
+                                                 pooled_channel_errors(result.intensities, true_int)),
+               "plain Lambertian LS baseline": (base_dir_err, base_int_err, base_dir,
+                                                pooled_channel_errors(base_int, true_int))}
     pixels = result.ndata // (3 * len(capture.views))
     lines = [
         "# DiLiGenT ball, 32 real images: per-image lights, shared material",
@@ -138,18 +146,21 @@ def main():
         f"{result.ndata} residuals.",
         "",
         "| method | dir mean (deg) | dir median | dir max | int median (%) | int p90 (%) | int max (%) "
-        "| dir after best rotation (deg) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| per-channel median / p90 (%) | dir after best rotation (deg) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, (d_err, i_err, directions) in figures.items():
-        d, i = summary(d_err), summary(i_err)
+    for name, (d_err, i_err, directions, pooled) in figures.items():
+        d, i, c = summary(d_err), summary(i_err), summary(pooled)
         lines.append(f"| {name} | {d['mean']:.3f} | {d['median']:.3f} | {d['max']:.3f} | "
                      f"{100 * i['median']:.2f} | {100 * i['p90']:.2f} | {100 * i['max']:.2f} | "
+                     f"{100 * c['median']:.2f} / {100 * c['p90']:.2f} | "
                      f"{best_rotation_residual(directions, true_dir):.3f} |")
     lines += ["", "Targets: mean direction error <= 1.05 deg, intensity error <= 1.0% median and <= 2.5% at "
               "the "
               "90th percentile, below the baseline; fit <= 30 s on the 2-core CPU.",
-              "Intensity error: after one least-squares scale per color channel (the albedo's color).",
+              "Intensity error: after one least-squares scale per color channel (the albedo's color); "
+              "int columns: the RGB vector's relative error per image; per-channel: every image and "
+              "channel pooled.",
               f"Median reported direction standard error: {np.median(result.direction_std_deg):.3f} deg "
               "(sandwich estimate; the errors above are dominated by model and calibration misfit, not "
               "noise)."]
