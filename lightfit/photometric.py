@@ -68,7 +68,7 @@ class PerImageOptions:
     robust: str | None = "huber"
     robust_scale: float = 2.0
     irls_rounds: int = 3
-    max_steps: int = 40
+    max_steps: int = 100
     rtol: float = 1e-5
 
     def __post_init__(self):
