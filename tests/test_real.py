@@ -260,7 +260,7 @@ def test_diligent_ball_imports(tmp_path):
 def test_default_edge_band_removes_the_bias_of_mixed_silhouette_pixels(icosphere):
     """A pixel-filtered photo (4 x 4 supersampled, box filter): the silhouette pixels mix object and black
     background. Measured: with them 1.97 deg off and reduced chi-square 9.1; with the default 1-px band out
-    0.10 deg and 1.03 (64 px, 0.5% noise)."""
+    0.10 deg and 1.03 (measured at 64 px, 0.5% noise; this test runs at 48 px)."""
     mesh = icosphere(subdivisions=4)
     size, ss = 48, 4
     material = lf.Material(ka=1.0, kd=0.7, ks=0.0)
