@@ -65,6 +65,7 @@ NO_SHININESS = "shininess not constrained"
 COINCIDE = "nearly coincide"
 FAR = "distance is not constrained"
 UNDETECTED = "is not detected"
+CORRELATED = "almost fully correlated"
 
 
 # ---------------------------------------------------------------------------------------------- lights
@@ -123,7 +124,9 @@ CASES = [
     HardCase("grazing_88deg", (directional(88.0, 30.0),)),
     HardCase("grazing_89.9deg", (directional(89.9, 200.0),)),
     HardCase("light_exactly_behind", (opposite_view(),), peak=None, expect=(BEHIND,), allow=(NO_SHININESS,)),
-    HardCase("light_along_view_no_terminator", (along_view(),)),
+    # Without a terminator only the rim's grazing pixels tell the light from the ambient; with the default
+    # 1-px silhouette band left out (FitOptions.edge_band) their correlation is ~0.99 and may be flagged.
+    HardCase("light_along_view_no_terminator", (along_view(),), allow=(CORRELATED,)),
     HardCase("shininess_1", (directional(30.0, 20.0),), shininess=1.0),
     HardCase("shininess_1e4", (directional(30.0, 20.0),), shininess=1e4, expect=(NO_SHININESS,)),
     HardCase("ks_zero", (directional(30.0, 20.0),), ks=0.0, held=("shininess is not identifiable",)),
