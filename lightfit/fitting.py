@@ -88,13 +88,14 @@ def free_parameters(kinds, *, ambient: bool = True, shininess: bool = True, ks: 
     return free, tuple(held)
 
 
-def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
+def prepare(mesh: Mesh | None, material: Material, *, kinds=None, initial_rig: LightRig | None = None,
             ambient: bool = True, fit_shininess: bool = True, fit_ks: bool = False,
             fit_albedo_scale: bool = False, shading: str = "pixel", specular_model: str = "phong",
             specular: bool | None = None, shadows: bool | None = None, environment: int | None = None
             ) -> tuple[Effects, FreeParameters, tuple[str, ...]]:
     """The effects to trace, the free parameters and what is held (in words) for a fit of this rig: the one
-    place where both are derived for a fit. ``shadows`` forces cast shadows on/off (default: on for a
+    place where both are derived for a fit. ``mesh`` is ``None`` for geometry without one (a normal map:
+    constant albedo, no cast shadows). ``shadows`` forces cast shadows on/off (default: on for a
     non-convex mesh or several objects, `lightfit.effects.shadows_for`). ``environment`` is the SH order (0,
     1, 2) of an environment to fit, or ``None`` (default: the initial rig's, if any); with one the ambient is
     not free (see `free_parameters`)."""
@@ -118,8 +119,9 @@ def prepare(mesh: Mesh, material: Material, *, kinds=None, initial_rig: LightRig
     else:
         ambient_traced = ambient or fixed_ambient
     effects = Effects(light_kinds=kinds, ambient=ambient_traced, specular=specular,
-                      specular_model=specular_model, shading=shading, albedo=mesh.albedo_source,
-                      shadows=shadows_for(mesh, shadows), environment=environment)
+                      specular_model=specular_model, shading=shading,
+                      albedo="constant" if mesh is None else mesh.albedo_source,
+                      shadows=False if mesh is None else shadows_for(mesh, shadows), environment=environment)
     free, held = free_parameters(kinds, ambient=ambient, shininess=fit_shininess, ks=fit_ks,
                                  albedo_scale=fit_albedo_scale, effects=effects)
     return effects, free, held
@@ -208,7 +210,7 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
         stacked = jax.tree_util.tree_map(lambda x: jnp.expand_dims(x, 0), padded[0])
     else:
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
-    out = jax.device_get(fit_on_devices(stacked, free, options, devices))
+    out = jax.device_get(fit_on_devices(stacked, free, options.for_engine(), devices))
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
     return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
 
@@ -356,7 +358,8 @@ def fit_observations(mesh: Mesh, material: Material, observations: list[Observat
                                   environment=environment)
     sensor = Sensor() if sensor is None else sensor
     problem, _ = build_problem(mesh, material, observations, effects, sensor, noise,
-                               pixel_fraction=options.pixel_fraction, seed=options.seed)
+                               pixel_fraction=options.pixel_fraction, seed=options.seed,
+                               edge_band=options.edge_band)
     fitter = functools.partial(fit_shadowed, mesh) if effects.shadows else fit_problem
     result = fitter(problem, free, options=options, initial_rig=initial_rig, noise=noise,
                     templates=templates, held=held)
@@ -524,6 +527,12 @@ def capture_templates(capture, kinds=None) -> tuple | None:
                  for spec in capture.rig_spec)
 
 
+def capture_geometry(capture):
+    """The capture's normal-map `GBuffer` ``(H, W)`` (shared by its views), or ``None`` for a mesh capture
+    (each view is rasterized)."""
+    return None if capture.normal_map is None else capture.normal_map.gbuffer()
+
+
 def capture_observations(capture) -> list[Observation]:
     return [Observation(view.camera, view.pixels, view.mask, view.saturated, view.name)
             for view in capture.views]
@@ -531,14 +540,22 @@ def capture_observations(capture) -> list[Observation]:
 
 def _capture_members(capture, kinds, options: FitOptions, per_image: bool):
     """The problems and per-member settings of one capture (one shared rig, or one per image)."""
+    if capture.per_image_lights and not per_image:
+        raise InvalidSceneError(
+            f"{capture.root}: rig.per_image: every image has its own light; fit it with "
+            "lightfit.photometric.fit_capture_per_image (shared material), or per_image=True / --per-image "
+            "(independent fits)")
     settings = capture_settings(capture, kinds)
     shadows = options.shadows if options.shadows is not None else capture.shadows
     effects, free, held = prepare(capture.mesh, capture.material, shadows=shadows, **settings)
     noise = capture_noise(capture)
     observations = capture_observations(capture)
     groups = [[view] for view in observations] if per_image else [observations]
+    geometry = capture_geometry(capture)
     problems = [build_problem(capture.mesh, capture.material, group, effects, capture.sensor, noise,
-                              pixel_fraction=options.pixel_fraction, seed=options.seed)[0]
+                              pixel_fraction=options.pixel_fraction, seed=options.seed,
+                              edge_band=options.edge_band,
+                              gbuffers=None if geometry is None else [geometry] * len(group))[0]
                 for group in groups]
     member = dict(free=free, initial_rig=settings["initial_rig"], templates=capture_templates(capture, kinds),
                   noise=noise, held=held, mesh=capture.mesh if effects.shadows else None)

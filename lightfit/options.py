@@ -75,6 +75,8 @@ class FitOptions:
             previous solve's lights (`lightfit.fitting.fit_shadowed`).
         shadow_margin_deg: with shadows, pixels whose visibility flips when a light moves by this angle
             (seen from the object) are excluded from the fit.
+        edge_band: foreground pixels within this many pixels of the G-buffer's silhouette (coverage edge) are
+            left out (default 1): a real photo's silhouette pixels mix object and background. 0 keeps them.
     """
 
     solver: SolverName = "lm"
@@ -95,6 +97,7 @@ class FitOptions:
     shadows: bool | None = None
     shadow_rounds: int = 6
     shadow_margin_deg: float = 1.0
+    edge_band: int = 1
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -109,6 +112,8 @@ class FitOptions:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
         if self.accept_chi2 is not None and not self.accept_chi2 > 0:
             raise InvalidSceneError(f"fit: accept_chi2 must be > 0, got {self.accept_chi2}")
+        if not isinstance(self.edge_band, int) or self.edge_band < 0:
+            raise InvalidSceneError(f"fit: edge_band must be an int >= 0, got {self.edge_band!r}")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
         if self.shadow_rounds < 1 or not self.shadow_margin_deg >= 0:
@@ -122,6 +127,11 @@ class FitOptions:
             return jnp.asarray(self.accept_chi2, jnp.result_type(float))
         nfree = jnp.maximum(jnp.asarray(nfree, jnp.result_type(float)), 1.0)
         return chi2_quantile_999(nfree) / nfree
+
+    def for_engine(self) -> FitOptions:
+        """These options with the host-only ``edge_band`` (used when pixels are gathered, never on the
+        device) at its default, so that it is not part of the compiled program's key."""
+        return dataclasses.replace(self, edge_band=FitOptions.edge_band)
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

@@ -1,4 +1,9 @@
-"""Rasterization: a triangle mesh and a pinhole camera to a G-buffer, once per view.
+"""Rasterization: a triangle mesh and a pinhole or orthographic camera to a G-buffer, once per view.
+
+**Orthographic cameras** reuse the pinhole machinery exactly: camera-space vertices are lifted to the plane
+``z = 1``, so the pinhole test through pixel ``(u, v)`` becomes the 2D test of ``K^-1 (u, v, 1)`` against the
+projected triangle and its barycentrics are the affine ones; the depth is those barycentrics applied to the
+vertices' real ``z`` (one more table entry per face, ``sum_i z_i n_i``), with no near plane.
 
 How it works, and why:
 
@@ -45,7 +50,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.numerics import safe_divide, safe_normalize
-from lightfit.scene import Camera, Mesh
+from lightfit.scene import Camera, InvalidSceneError, Mesh
 
 
 class Surface(eqx.Module):
@@ -292,23 +297,32 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     """Work items ``(tile_of_item (N,), triangles_of_item (N, C))`` with -1 padding, and the camera-space
     triangle table ``(F + 1, 10)`` in ``table_dtype`` (rows of binned faces: the three edge-plane normals
     ``v1 x v2, v2 x v0, v0 x v1`` and ``v0.(v1 x v2)``, computed in float64; other rows and the last
-    are 0)."""
+    are 0). Orthographic cameras: the vertices are lifted to ``z = 1`` and the table has 13 columns, the
+    last three ``sum_i z_i n_i`` (the depth plane)."""
     K = np.asarray(camera.K, dtype=np.float64)
     R = np.asarray(camera.R, dtype=np.float64)
     t = np.asarray(camera.t, dtype=np.float64)
     vertices = _rows_matmul(np.asarray(mesh.vertices, dtype=np.float64), R.T) + t
+    depth = None
+    if camera.orthographic:  # lifted to the plane z = 1 (module docstring); the depth goes in the table
+        depth = vertices[:, 2].copy()
+        vertices[:, 2] = 1.0
+        near = 0.5
     xyz = tuple(np.ascontiguousarray(vertices[:, k]) for k in range(3))
     faces = np.asarray(mesh.faces)
     n_faces = faces.shape[0]
     width, height = camera.width, camera.height
-    table = np.zeros((n_faces + 1, 10), dtype=table_dtype)
+    table = np.zeros((n_faces + 1, 10 if depth is None else 13), dtype=table_dtype)
     parts = []
     for start in range(0, n_faces, _FACE_CHUNK):
         chunk = faces[start:start + _FACE_CHUNK]
         corners = tuple(np.ascontiguousarray(chunk[:, k]) for k in range(3))
         ids, box, rows = _setup_faces(xyz, corners, K, near, cull_backfaces, width, height)
         ids += start
-        table[ids] = rows
+        table[ids, :10] = rows
+        if depth is not None:  # sum_i z_i n_i: the depth interpolated with the barycentrics is d.m / sum(w)
+            z = depth[chunk[ids - start]]  # (n, 3)
+            table[ids, 10:13] = sum(z[:, [i]] * rows[:, 3 * i:3 * i + 3] for i in range(3))
         parts.append((ids, *box))
     ids, col0, col1, row0, row1 = (np.concatenate(x) for x in zip(*parts, strict=True))
     if ids.size == 0:
@@ -370,10 +384,12 @@ def _pixel_rays(K_inv: Array, rows: Array, cols: Array) -> Array:
     return (cols[..., None] * K_inv[:, 0] + rows[..., None] * K_inv[:, 1] + K_inv[:, 2])
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "tile_size", "near"))
-def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 10"],
-             K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float):
-    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``'s last row is an all-zero pad."""
+@functools.partial(jax.jit, static_argnames=("width", "height", "tile_size", "near", "orthographic"))
+def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 T"],
+             K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float,
+             orthographic: bool = False):
+    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``'s last row is an all-zero pad.
+    Orthographic: the depth is the lifted triangle's depth plane (table columns 10-12), no near plane."""
     tiles_x = -(-width // tile_size)
     local = jnp.arange(tile_size * tile_size)
     local_row, local_col = local // tile_size, local % tile_size
@@ -390,8 +406,13 @@ def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], tab
         planes = data[..., :9].reshape(data.shape[:2] + (3, 3))
         w = jnp.einsum("bpk,bcjk->bpcj", rays, planes)  # (B, P, C, 3)
         w_sum = jnp.sum(w, axis=-1)
-        depth = safe_divide(data[:, None, :, 9], w_sum)
-        inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & (depth > near)
+        if orthographic:
+            depth = safe_divide(jnp.einsum("bpk,bck->bpc", rays, data[..., 10:13]), w_sum)
+            in_front = True
+        else:
+            depth = safe_divide(data[:, None, :, 9], w_sum)
+            in_front = depth > near
+        inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & in_front
         depth = jnp.where(inside & on_image[..., None], depth, jnp.inf)
         best_depth = jnp.min(depth, axis=-1)
         # Exact ties go to the smaller id, within an item as across items: the result does not depend on how
@@ -438,6 +459,9 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
     mask = visible >= 0
     face = mesh.faces[jnp.where(mask, visible, 0)]  # (N, 3)
     cam_vertices = camera.world_to_camera(mesh.vertices)
+    if camera.orthographic:  # lifted to z = 1: the same coverage test and (affine) barycentrics
+        vertex_depth = cam_vertices[:, 2]
+        cam_vertices = cam_vertices.at[:, 2].set(1.0)
     v0, v1, v2 = (cam_vertices[face[:, i]] for i in range(3))
     rays = _pixel_rays(jnp.linalg.inv(camera.K), rows.astype(dtype), cols.astype(dtype))
     w = jnp.stack([jnp.sum(rays * jnp.cross(v1, v2), -1), jnp.sum(rays * jnp.cross(v2, v0), -1),
@@ -449,6 +473,8 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
     bary = jnp.clip(safe_divide(w, w_sum[:, None]), 0.0, 1.0)
     bary = safe_divide(bary, jnp.sum(bary, -1, keepdims=True))
     depth = safe_divide(det, w_sum)
+    if camera.orthographic:
+        depth = jnp.einsum("nk,nk->n", bary, vertex_depth[face])
 
     def interpolate(values):
         return jnp.einsum("nk,nkc->nc", bary, values[face])
@@ -465,14 +491,14 @@ def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth
         albedo = interpolate(mesh.vertex_colors)
     else:
         albedo = jnp.ones_like(position)
-    view_dir = safe_normalize(camera.center - position)
+    view_dir = camera.toward_camera(position)
 
     def on_mask(x):
         return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
 
     surface = Surface(*(on_mask(x).reshape(height, width, 3) for x in (position, normal, albedo, view_dir)))
     vertex_surface = Surface(position=mesh.vertices, normal=mesh.vertex_normals, albedo=_vertex_albedo(mesh),
-                             view_dir=safe_normalize(camera.center - mesh.vertices))
+                             view_dir=camera.toward_camera(mesh.vertices))
     image = (height, width)
     return GBuffer(
         mask=mask.reshape(image),
@@ -496,7 +522,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
 
     Args:
         mesh: the triangle mesh, world space.
-        camera: OpenCV pinhole camera.
+        camera: OpenCV pinhole or orthographic camera (orthographic: no near-plane clipping, every face along
+            the axis is seen and the nearest ``z`` wins).
         smooth_normals: interpolate vertex normals (default) or use flat face normals.
         cull_backfaces: drop faces whose winding faces away from the camera (fine for closed meshes; keep them
             for open surfaces seen from behind).
@@ -518,5 +545,111 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
         tiles, tris = _batched_items(item_tile, item_tris, table.shape[0] - 1, items_per_batch)
         visible = _zbuffer(
             jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
-            width=camera.width, height=camera.height, tile_size=tile_size, near=float(near))
+            width=camera.width, height=camera.height, tile_size=tile_size, near=float(near),
+            orthographic=camera.orthographic)
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
+
+
+def gbuffer_from_normal_map(camera: Camera, normals, mask, *, depth=None, position=None,
+                            albedo=None) -> GBuffer:
+    """A `GBuffer` ``(H, W)`` read straight from a per-pixel normal map: geometry without a mesh.
+
+    Args:
+        camera: the camera whose pixel grid the maps are on (``H, W = camera.height, camera.width``).
+        normals: ``(H, W, 3)`` world-space normals toward the outside (normalized here; zero-length or
+            non-finite normals leave their pixel out of the mask).
+        mask: ``(H, W)`` bool, True on the object.
+        depth: optional ``(H, W)`` camera-space ``z`` of the surface; pinhole cameras place the point at
+            ``depth * K^-1 (u, v, 1)``, orthographic ones at ``(K^-1 (u, v, 1) x, y, depth)``.
+        position: optional ``(H, W, 3)`` world positions (wins over ``depth``).
+        albedo: optional ``(H, W, 3)`` albedo multiplier (default ones).
+
+    Without ``depth`` and ``position`` an orthographic camera puts the points on its ``z = 0`` plane
+    (directional lights and the view direction do not depend on where they are); a pinhole camera needs one
+    of them (its view direction does).
+
+    Raises:
+        InvalidSceneError: arrays of the wrong shape, or a pinhole camera without depth or position.
+
+    The G-buffer has no triangles (``triangle_id`` -1, zero barycentrics, one dummy vertex), so it is
+    shaded per pixel only.
+    """
+    height, width = camera.height, camera.width
+    normals = np.asarray(normals, np.float64)
+    mask = np.asarray(mask, bool)
+    if normals.shape != (height, width, 3):
+        raise InvalidSceneError(f"normal map: expected shape ({height}, {width}, 3), got {normals.shape}")
+    if mask.shape != (height, width):
+        raise InvalidSceneError(f"normal map mask: expected shape ({height}, {width}), got {mask.shape}")
+    length = np.linalg.norm(normals, axis=-1)
+    good = np.isfinite(length) & (length > 1e-6)
+    mask = mask & good
+    unit = np.where(good[..., None], normals / np.where(good, length, 1.0)[..., None], 0.0)
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([cols, rows, np.ones_like(rows)], axis=-1) @ np.linalg.inv(np.asarray(camera.K,
+                                                                                          np.float64)).T
+    R, t = np.asarray(camera.R, np.float64), np.asarray(camera.t, np.float64)
+    if position is not None:
+        position = np.asarray(position, np.float64)
+        if position.shape != (height, width, 3):
+            raise InvalidSceneError(f"normal map position: expected shape ({height}, {width}, 3), "
+                                    f"got {position.shape}")
+        cam_z = (position @ R.T + t)[..., 2]
+    else:
+        if depth is None:
+            if not camera.orthographic:
+                raise InvalidSceneError("normal map: a pinhole camera needs a depth or position map (the "
+                                        "view direction depends on where the surface is)")
+            depth = np.zeros((height, width))
+        depth = np.asarray(depth, np.float64)
+        if depth.shape != (height, width):
+            raise InvalidSceneError(f"normal map depth: expected shape ({height}, {width}), "
+                                    f"got {depth.shape}")
+        cam = rays * depth[..., None] if not camera.orthographic else np.concatenate(
+            [rays[..., :2], depth[..., None]], axis=-1)
+        position = (cam - t) @ R  # x_world = R^T (x_cam - t)
+        cam_z = depth
+    finite = np.all(np.isfinite(position), axis=-1)
+    mask = mask & finite
+    albedo = np.ones((height, width, 3)) if albedo is None else np.asarray(albedo, np.float64)
+    if albedo.shape != (height, width, 3):
+        raise InvalidSceneError(f"normal map albedo: expected shape ({height}, {width}, 3), "
+                                f"got {albedo.shape}")
+    dtype = jnp.result_type(float)
+    on = mask[..., None]
+
+    def as_array(x):
+        return jnp.asarray(np.where(on if x.ndim == 3 else mask, x, 0.0), dtype)
+
+    position = np.where(on, position, 0.0)
+    view_dir = camera.toward_camera(jnp.asarray(position, dtype))
+    surface = Surface(as_array(position), as_array(unit), as_array(albedo), as_array(np.asarray(view_dir)))
+    one = jnp.zeros((1, 3), dtype)
+    return GBuffer(
+        mask=jnp.asarray(mask),
+        depth=as_array(np.where(np.isfinite(cam_z), cam_z, 0.0)),
+        triangle_id=jnp.full((height, width), -1, jnp.int32),
+        barycentrics=jnp.zeros((height, width, 3), dtype),
+        vertex_ids=jnp.zeros((height, width, 3), jnp.int32),
+        front_facing=jnp.asarray(mask),
+        surface=surface,
+        vertex_surface=Surface(one, one, jnp.ones((1, 3), dtype), one),
+    )
+
+
+def silhouette_band(mask, width: int) -> np.ndarray:
+    """``(H, W)`` bool: pixels of ``mask`` (the G-buffer's coverage) within ``width`` pixels (Chebyshev
+    distance) of an uncovered pixel: the silhouette band, whose photographed values mix object and background
+    (a lens, a pixel filter or a mask drawn on the photo). The image border is not a silhouette. Host NumPy;
+    ``width = 0`` gives an empty band."""
+    mask = np.asarray(mask, bool)
+    band = np.zeros_like(mask)
+    if width <= 0:
+        return band
+    outside = np.pad(~mask, width, constant_values=False)
+    height, wide = mask.shape
+    near = np.zeros_like(mask)
+    for dy in range(-width, width + 1):
+        for dx in range(-width, width + 1):
+            near |= outside[width + dy:width + dy + height, width + dx:width + dx + wide]
+    return mask & near

@@ -13,6 +13,7 @@ import numpy as np
 from lightfit.capture.atomic import atomic_folder
 from lightfit.capture.images import float_image_suffix, write_image, write_mask
 from lightfit.capture.nodes import Node, resolve_inside
+from lightfit.capture.normal_maps import write_normal_map
 from lightfit.capture.serialize import (
     camera_to_json,
     camera_to_opengl,
@@ -32,6 +33,7 @@ from lightfit.capture.types import (
     TRUTH_FILE,
     CaptureError,
     LightSpec,
+    NormalMap,
     Truth,
 )
 from lightfit.scene import LIGHT_KINDS, AmbientLight, Camera, LightRig, Material
@@ -39,7 +41,7 @@ from lightfit.sensor import NoiseModel, Sensor, linear_to_srgb_np
 
 
 def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: AmbientLight | None,
-                   environment: int | None = None, initial_environment=None) -> dict:
+                   environment: int | None = None, initial_environment=None, per_image: bool = False) -> dict:
     lights = []
     for spec in specs:
         entry: dict[str, Any] = {"kind": spec.kind}
@@ -60,6 +62,8 @@ def _rig_spec_json(specs: Sequence[LightSpec], ambient: bool, initial_ambient: A
         out["environment"] = {"order": int(environment)}
         if initial_environment is not None:
             out["environment"]["init"] = {"coefficients": floats(initial_environment.coefficients)}
+    if per_image:
+        out["per_image"] = True
     return out
 
 
@@ -119,7 +123,8 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
                   cameras_format: str = "scene", mesh_file: str = "mesh.ply", name: str | None = None,
                   truth: Truth | None = None, float_suffix: str | None = None,
                   overwrite: bool = False, shadows: bool | None = None, environment: int | None = None,
-                  initial_environment=None) -> Path:
+                  initial_environment=None, normal_map: NormalMap | None = None,
+                  per_image_lights: bool = False) -> Path:
     """Write a capture folder (format_version 1); the whole folder appears at once (written to a temporary
     sibling folder, then renamed).
 
@@ -127,7 +132,7 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         path: the folder to create. It must not exist, or be empty, or (with ``overwrite``) be a capture
             folder.
         mesh: a ``trimesh.Trimesh``, written to ``mesh_file`` (binary PLY by default, with vertex normals and
-            UVs).
+            UVs); ``None`` with ``normal_map``.
         material: the known material (``shininess`` is the fit's initial value when it is fitted).
         cameras: one OpenCV camera per image.
         images: ``(H, W, 3)`` RGB stored values: ``uint8``/``uint16`` codes, or floats in ``[0, 1]`` (encoded
@@ -159,6 +164,9 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         environment: SH order (0, 1, 2) of an environment to fit (``rig.environment``; default
             ``initial_rig``'s, if it has one), or ``None``.
         initial_environment: its initial `lightfit.scene.SHLight` (default ``initial_rig``'s).
+        normal_map: the geometry as a `NormalMap` instead of a mesh (written under ``geometry/``); every
+            camera must be the normal map's.
+        per_image_lights: each image has its own rig of this spec (``rig.per_image``: photometric stereo).
 
     Returns:
         The folder's path.
@@ -201,26 +209,34 @@ def write_capture(path: str | os.PathLike, *, mesh, material: Material, cameras:
         if np.shape(image) != (camera.height, camera.width, 3):
             raise CaptureError(f"write_capture: images[{index}] has shape {np.shape(image)}, its camera "
                                f"needs ({camera.height}, {camera.width}, 3)")
+    if (mesh is None) == (normal_map is None):
+        raise CaptureError("write_capture: give the geometry as a mesh or a normal_map (one of the two)")
+    if normal_map is not None:
+        if texture is not None or shading != "pixel":
+            raise CaptureError("write_capture: a normal_map capture has no texture and is shaded per pixel")
+        if cameras_format != "scene":
+            raise CaptureError("write_capture: a normal_map capture keeps its camera in scene.json")
+        if not all(camera.same_as(normal_map.camera, atol=1e-6) for camera in cameras):
+            raise CaptureError("write_capture: every camera of a normal_map capture must be its camera")
     check_destination(root, overwrite=overwrite)
     with atomic_folder(root) as staging:
         _write_capture_files(staging, mesh=mesh, material=material, cameras=cameras, images=images,
                              masks=masks,
                              rig=_rig_spec_json(specs, ambient, initial_ambient, environment,
-                                                initial_environment), sensor=sensor,
+                                                initial_environment, per_image_lights), sensor=sensor,
                              noise=noise, texture=texture,
                              fit={"shininess": bool(fit_shininess), "ks": bool(fit_ks),
                                   "albedo_scale": bool(fit_albedo_scale)},
                              shading=shading, specular_model=specular_model, cameras_format=cameras_format,
                              mesh_file=mesh_file, name=name, truth=truth,
-                             suffix=_image_suffix(noise.bit_depth, float_suffix), shadows=shadows)
+                             suffix=_image_suffix(noise.bit_depth, float_suffix), shadows=shadows,
+                             normal_map=normal_map)
     return root
 
 
 
 
-def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
-                         texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
-                         suffix, shadows=None) -> None:
+def _write_mesh(root: Path, mesh, mesh_file: str, texture) -> None:
     import trimesh
 
     mesh_path, _ = resolve_inside(Node(mesh_file, "mesh", "write_capture"), root)
@@ -233,10 +249,19 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
         mesh_path.write_bytes(data)
     else:
         mesh.export(str(mesh_path))
+
+
+def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, rig, sensor, noise,
+                         texture, fit, shading, specular_model, cameras_format, mesh_file, name, truth,
+                         suffix, shadows=None, normal_map=None) -> None:
     scene: dict[str, Any] = {"format_version": FORMAT_VERSION}
     if name is not None:
         scene["name"] = name
-    scene["mesh"] = mesh_file
+    if normal_map is not None:
+        scene["normal_map"] = write_normal_map(root, normal_map)
+    else:
+        _write_mesh(root, mesh, mesh_file, texture)
+        scene["mesh"] = mesh_file
     if texture is not None:
         write_image(root / "texture.png", linear_to_srgb_np(np.clip(texture, 0.0, 1.0)), bit_depth=8)
         scene["texture"] = "texture.png"
@@ -268,6 +293,9 @@ def _write_capture_files(root: Path, *, mesh, material, cameras, images, masks, 
         entry["camera"] = camera_to_json(camera)
         entries.append(entry)
         K = np.asarray(camera.K, np.float64)
+        if camera.orthographic and cameras_format == "transforms":
+            raise CaptureError(f"write_capture: cameras[{index}] is orthographic, which transforms.json "
+                               "cannot express (use cameras_format='scene')")
         if K[0, 1] != 0 and cameras_format == "transforms":
             raise CaptureError(
                 f"write_capture: cameras[{index}] has skew, which transforms.json cannot express")
