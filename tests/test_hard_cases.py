@@ -65,7 +65,6 @@ NO_SHININESS = "shininess not constrained"
 COINCIDE = "nearly coincide"
 FAR = "distance is not constrained"
 UNDETECTED = "is not detected"
-CORRELATED = "almost fully correlated"
 
 
 # ---------------------------------------------------------------------------------------------- lights
@@ -117,6 +116,7 @@ class HardCase:
     expect: tuple[str, ...] = ()
     allow: tuple[str, ...] = ()
     held: tuple[str, ...] = ()
+    edge_band: int = 1
 
 
 CASES = [
@@ -124,9 +124,10 @@ CASES = [
     HardCase("grazing_88deg", (directional(88.0, 30.0),)),
     HardCase("grazing_89.9deg", (directional(89.9, 200.0),)),
     HardCase("light_exactly_behind", (opposite_view(),), peak=None, expect=(BEHIND,), allow=(NO_SHININESS,)),
-    # Without a terminator only the rim's grazing pixels tell the light from the ambient; with the default
-    # 1-px silhouette band left out (FitOptions.edge_band) their correlation is ~0.99 and may be flagged.
-    HardCase("light_along_view_no_terminator", (along_view(),), allow=(CORRELATED,)),
+    # Without a terminator only the rim's grazing pixels tell the light from the ambient: keep them (the
+    # default 1-px silhouette band, FitOptions.edge_band, is for real photos' mixed edge pixels, which this
+    # point-sampled render does not have; without them light and ambient correlate at ~0.99).
+    HardCase("light_along_view_no_terminator", (along_view(),), edge_band=0),
     HardCase("shininess_1", (directional(30.0, 20.0),), shininess=1.0),
     HardCase("shininess_1e4", (directional(30.0, 20.0),), shininess=1e4, expect=(NO_SHININESS,)),
     HardCase("ks_zero", (directional(30.0, 20.0),), ks=0.0, held=("shininess is not identifiable",)),
@@ -252,7 +253,8 @@ def fitted(case: HardCase, dtype: str) -> lf.FitResult:
     observation = lf.Observation(capture.camera, capture.pixels, mask=capture.mask)
     return lf.fit_observations(capture.mesh, initial, [observation], kinds=capture.rig.kinds,
                                sensor=lf.Sensor(case.exposure, case.noise.srgb), noise=case.noise,
-                               ambient=True, fit_shininess=True, templates=templates)
+                               ambient=True, fit_shininess=True, templates=templates,
+                               options=lf.FitOptions(edge_band=case.edge_band))
 
 
 def in_precision(dtype):
