@@ -81,7 +81,7 @@ def test_a_fit_the_data_contradict_is_not_a_success(tmp_path):
     result = lf.fit(capture, kinds=("directional",))  # one light for two: no basin explains the photo
     assert "inadequate: reduced chi-square" in result.status, result.status
     assert not result.success
-    assert result.reduced_chi2 > lf.FitOptions().accept_chi2
+    assert result.reduced_chi2 > float(lf.FitOptions().reduced_chi2_limit(result.nfree))
     assert f"{result.reduced_chi2:.3g}" in result.status
 
 
