@@ -203,7 +203,8 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
                                         for light in rig.lights]
     rig = LightRig([light if n is None else AreaLight(light.center, light.normal, light.size, light.intensity,
                                                       samples_per_side=n)
-                    for light, n in zip(rig.lights, model_samples, strict=True)], rig.ambient)
+                    for light, n in zip(rig.lights, model_samples, strict=True)], rig.ambient,
+                   rig.environment)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     images = [apply_noise(image, noise, rng) for image in clean]
     return Synthesized(geometry=geometry, mesh=mesh, cameras=cameras, rig=rig, material=material,

@@ -244,13 +244,15 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     rungs = len(DISTANCE_LADDER)
     counts = [table.shape[0] * (1 if kind == "directional" else rungs) for kind in distinct_kinds]
     offsets = np.cumsum([0] + counts)
-    # Per candidate: kind index, direction and rung (host-known layout, device values).
-    cand_kind = jnp.asarray(np.concatenate([np.full(c, k) for k, c in enumerate(counts)]), jnp.int32)
+    # Per candidate: kind index, direction and rung (host-known layout, device values; none without lights:
+    # an environment alone has only its closed-form coefficients, one start per material).
+    cand_kind = jnp.asarray(np.concatenate([np.full(c, k) for k, c in enumerate(counts)] + [np.zeros(0)]),
+                            jnp.int32)
     cand_dir = jnp.concatenate([table if kind == "directional" else jnp.repeat(table, rungs, 0)
-                                for kind in distinct_kinds])
+                                for kind in distinct_kinds] + [jnp.zeros((0, 3), dtype)])
     cand_rung = np.concatenate([np.zeros(c, np.int32) if kind == "directional" else np.tile(np.arange(rungs),
                                                                                                c // rungs)
-                                for kind, c in zip(distinct_kinds, counts, strict=True)])
+                                for kind, c in zip(distinct_kinds, counts, strict=True)] + [np.zeros(0)])
     cand_rung = jnp.asarray(cand_rung, jnp.int32)
     w = problem.weights
     if fit_ambient:
@@ -335,7 +337,8 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         costs = jnp.where(allowed & jnp.isfinite(costs), costs, jnp.inf)
         return _select_distinct(s, state, costs, cand_kind, cand_dir, cand_rung, candidate_image, beam)
 
-    state = jax.lax.fori_loop(0, num_lights, step, state)
+    if num_lights:
+        state = jax.lax.fori_loop(0, num_lights, step, state)
     return _beam_rigs(problem, template, materials, state, kinds, distinct_kinds, fit_ambient)
 
 
