@@ -8,6 +8,9 @@ intensity free: 5 parameters), Gaussian read noise. Every run starts from the sa
 25% off) with one start, so it executes the same compiled programs on the same inputs; any difference would
 come from non-deterministic execution (threaded reductions, uninitialized memory), which is what this
 guards against. `FitResult` values, standard errors and covariance are compared with ``np.array_equal``.
+
+The default run checks four combinations, each solver and each linear solver at least once (``CI``; one
+compilation each); tests/slow/test_repeatability_all.py checks the other six (``COMBINATIONS`` minus ``CI``).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ VIEW = unit((0.2, 0.3, 1.0))
 NOISE = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
 COMBINATIONS = [(solver, linear) for solver in ("lm", "gn", "dogleg") for linear in ("cholesky", "svd", "qr")]
 COMBINATIONS.append(("bfgs", "cholesky"))  # the linear solver is not used by BFGS: one row
+CI = [("lm", "cholesky"), ("gn", "svd"), ("dogleg", "qr"), ("bfgs", "cholesky")]  # the default solver first
 
 
 @functools.lru_cache(maxsize=1)
@@ -46,8 +50,13 @@ def problem_and_start():
     return problem, free, start
 
 
-@pytest.mark.parametrize("solver, linear_solver", COMBINATIONS, ids=[f"{s}-{ls}" for s, ls in COMBINATIONS])
+@pytest.mark.parametrize("solver, linear_solver", CI, ids=[f"{s}-{ls}" for s, ls in CI])
 def test_same_fit_twenty_times_is_bit_identical(solver, linear_solver):
+    check_bit_identical(solver, linear_solver)
+
+
+def check_bit_identical(solver: str, linear_solver: str) -> None:
+    """``RUNS`` fits with one solver and linear solver: bit-identical values, errors, status and steps."""
     problem, free, start = problem_and_start()
     options = lf.FitOptions(solver=solver, linear_solver=linear_solver, n_starts=1)
     results = [fit_problem(problem, free, options=options, initial_rig=start, noise=NOISE)
