@@ -397,9 +397,10 @@ def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: 
 
     Not adequate when (a) with a noise model, the reduced chi-square (without the robust loss) is above
     ``options.reduced_chi2_limit(nfree)`` (by default the 99.9% quantile: the data contradict the model at
-    the solution); or (b) a start of the search scored a closed-form cost more than 2% below the solution's
-    own closed-form cost on the same pixels and weights: a better basin exists that the solves did not reach
-    (not judged under a robust loss, whose solution does not minimize that cost).
+    the solution); or (b) a start of the search scored a closed-form cost more than 2% below the
+    solution's own closed-form cost on the same pixels and weights: a better basin exists that the solves
+    did not reach. Neither is judged under a robust loss: it declares outliers expected, and its solution
+    does not minimize the plain cost.
 
     Returns ``adequate``, ``reduced_chi2_plain``, ``best_start_cost`` and ``solution_start_cost``.
     """
@@ -410,8 +411,9 @@ def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: 
     best_start = jnp.min(jnp.where(jnp.isfinite(start_costs), start_costs, jnp.inf))
     # (With a robust loss the solution does not minimize the plain cost the starts were scored by.)
     better_basin = (best_start < 0.98 * own) if options.robust is None else jnp.array(False)
-    fits_noise = (reduced <= options.reduced_chi2_limit(nfree)) if member.problem.noise_known \
-        else jnp.array(True)
+    # A robust loss declares outliers expected (an unmodelled shadow): their plain chi-square is no verdict.
+    fits_noise = (reduced <= options.reduced_chi2_limit(nfree)) \
+        if member.problem.noise_known and options.robust is None else jnp.array(True)
     return dict(adequate=fits_noise & ~better_basin, reduced_chi2_plain=reduced, best_start_cost=best_start,
                 solution_start_cost=own)
 

@@ -60,7 +60,8 @@ class FitOptions:
             a chi-square with ``ndata - nvarys`` degrees of freedom (about ``1 + 3.1 sqrt(2 / nfree)``), so
             an answer the data contradict at p < 0.001 is never a success. Photos with effects the model
             lacks (interreflections, a non-Phong surface) fit above it even in the right basin: give a
-            looser value (e.g. 2) and read the flags.
+            looser value (e.g. 2) and read the flags. Not applied with a ``robust`` loss (outliers are then
+            expected; the flags still report the reduced chi-square).
             See `reduced_chi2_limit`.
         robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on whitened residuals, for outliers such as
             unmodelled shadows; ``robust_scale`` is its transition in units of the noise standard deviation.

@@ -315,7 +315,7 @@ def assess(problem: Problem, free: FreeParameters, rig: LightRig, material: Mate
     # Adequacy here is the noise test alone (no search was run to compare basins with).
     numbers = dict(numbers, status=status_index, steps=steps, starts=starts,
                    center=np.asarray(problem.center),
-                   adequate=not (problem.noise_known
+                   adequate=not (problem.noise_known and options.robust is None
                                  and reduced > float(options.reduced_chi2_limit(max(ndata - free.size, 1)))),
                    reduced_chi2_plain=reduced, best_start_cost=np.inf, solution_start_cost=np.inf)
     result = result_from_output(numbers, free, options=dataclasses.replace(options, record_history=False),

@@ -96,13 +96,16 @@ def test_cli_exits_1_on_an_inadequate_fit(tmp_path, capsys):
     assert report["success"] is False and "inadequate" in report["status"]
 
 
-@pytest.mark.parametrize("index", [0, 1, 2, 3])
+def small_cases():
+    """Scenes of the randomized suite with one or two lights on the convex objects (small images)."""
+    return [c for c in recovery.draw_cases(60, seed=7, size=SIZE) if len(c.placements) <= 2
+            and c.scene in ("sphere", "ellipsoid")]
+
+
+@pytest.mark.parametrize("index", [0, 1])  # more of them: tests/slow/test_recovery_more.py
 def test_randomized_recovery_subset(index):
-    """Cases of the randomized suite (one or two lights, small images): global basin, and never a wrong
-    answer reported as success."""
-    cases = [c for c in recovery.draw_cases(60, seed=7, size=SIZE) if len(c.placements) <= 2
-             and c.scene in ("sphere", "ellipsoid")]
-    row = recovery.run_case(cases[index])
+    """Cases of the randomized suite: global basin, and never a wrong answer reported as success."""
+    row = recovery.run_case(small_cases()[index])
     assert not row["wrong_success"], row
     assert row["global_basin"], row
 
