@@ -32,7 +32,6 @@ import itertools
 import json
 import math
 import multiprocessing
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -144,13 +143,6 @@ def _matching(fitted, truth, center) -> tuple[int, ...]:
     return best
 
 
-def chi2_quantile(q: float, dof: int) -> float:
-    """The ``q`` quantile of a chi-square with ``dof`` degrees of freedom (Wilson-Hilferty: within 2% for
-    ``dof >= 3`` at ``q = 0.999``; no SciPy needed where the benchmark runs)."""
-    z = statistics.NormalDist().inv_cdf(q)
-    return dof * (1.0 - 2.0 / (9.0 * dof) + z * math.sqrt(2.0 / (9.0 * dof))) ** 3
-
-
 def run_case(case: Case, options_overrides: dict | None = None) -> dict:
     """Render, fit and score one case; returns one CSV row."""
     import equinox as eqx
@@ -159,6 +151,7 @@ def run_case(case: Case, options_overrides: dict | None = None) -> dict:
     from data_synth.suite import build
     from lightfit.engine import NoiseParameters
     from lightfit.fitting import prepare
+    from lightfit.numerics import chi2_quantile_999
     from lightfit.uncertainty import assess
 
     synth = build(_spec(case))
@@ -186,7 +179,7 @@ def run_case(case: Case, options_overrides: dict | None = None) -> dict:
     chi2_true = assess(at_truth, free, truth_rig, truth_material, **quiet).chi2
     chi2_fit = assess(at_truth, free, result.rig, result.material, **quiet).chi2
     p = len(result.names)
-    threshold = chi2_quantile(0.999, p)
+    threshold = float(chi2_quantile_999(p))
     global_basin = bool(chi2_fit - chi2_true <= threshold)
     center = np.asarray(problem.center, np.float64)
     order = _matching(result.rig.lights, truth_rig.lights, center)
