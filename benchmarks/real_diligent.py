@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import platform
 import tempfile
 import time
@@ -76,6 +77,14 @@ def lambertian_baseline(capture):
         directions.append(total / np.linalg.norm(total))
         intensities.append(np.linalg.norm(b, axis=0))
     return np.array(directions), np.array(intensities)
+
+
+def load_average() -> str:
+    """The 1/5/15-minute load averages (the 2-core machine is shared with other jobs)."""
+    try:
+        return ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
 
 
 def summary(errors):

@@ -62,7 +62,12 @@ class PerImageOptions:
         robust_scale: the Huber transition in residual standard deviations.
         irls_rounds: re-weighting rounds of the robust loss (each a full LM solve from the last solution).
         max_steps: LM steps per solve.
-        rtol: a solve stops when a step lowers the cost by less than this fraction.
+        rtol: a solve stops when a step changes the cost by less than this fraction.
+        reweight_rtol: the same for the IRLS rounds before the last (their solutions only set the next
+            round's weights; the last round is solved to ``rtol``).
+        robust_scope: without a noise model, ``"image"`` (default) estimates the residual scale per image and
+            color channel (it both sets the Huber transition and whitens that image's channel), ``"all"``
+            one scale for every residual. (With a noise model the residuals are already whitened: scale 1.)
     """
 
     robust: str | None = "huber"
@@ -70,11 +75,16 @@ class PerImageOptions:
     irls_rounds: int = 3
     max_steps: int = 100
     rtol: float = 1e-5
+    reweight_rtol: float = 1e-3
+    robust_scope: str = "image"
 
     def __post_init__(self):
         if self.robust not in ROBUST_LOSSES:
             raise InvalidSceneError(f"per-image fit: robust must be one of {ROBUST_LOSSES}, "
                                     f"got {self.robust!r}")
+        if self.robust_scope not in ("image", "all"):
+            raise InvalidSceneError(f"per-image fit: robust_scope must be 'image' or 'all', got "
+                                    f"{self.robust_scope!r}")
         if self.irls_rounds < 1 or self.max_steps < 1 or not self.robust_scale > 0:
             raise InvalidSceneError("per-image fit: irls_rounds, max_steps >= 1 and robust_scale > 0 needed")
 
@@ -97,6 +107,8 @@ class PerImageResult:
             residual scale of the last round.
         steps: LM steps over every round; converged: every solve stopped on its tolerance; time_s: wall time.
         held: what is held, in words.
+        noise_known: the weights whiten by a calibrated noise model; robust: the loss (``None``, ``"huber"``);
+        specular: a specular lobe was fitted; history: the robust cost after each LM step, every round.
     """
 
     directions: np.ndarray
@@ -116,6 +128,10 @@ class PerImageResult:
     converged: bool
     time_s: float
     held: tuple[str, ...]
+    noise_known: bool = False
+    robust: str | None = None
+    specular: bool = False
+    history: np.ndarray | None = None
 
 
 def _tangent_basis(direction):
@@ -132,45 +148,71 @@ class _Anchor(eqx.Module):
     material: Material
 
 
-def _unpack(theta, phi, anchor_dir, anchor_int, material: Material, specular: bool):
+def _moved(angles, phi, anchor_dir, material: Material, specular: bool):
+    """The direction tilted by ``angles`` (2,) from ``anchor_dir`` and the material with the log-scales
+    ``phi`` (S,) applied to ``ks`` and ``n``."""
     u, v = _tangent_basis(anchor_dir)
-    direction = safe_normalize(anchor_dir + theta[0] * u + theta[1] * v)
-    intensity = anchor_int * jnp.exp(theta[2:5])
+    direction = safe_normalize(anchor_dir + angles[0] * u + angles[1] * v)
     if specular:
         material = Material(ka=material.ka, kd=material.kd, ks=material.ks * jnp.exp(phi[0]),
                             shininess=material.shininess * jnp.exp(phi[1]))
-    return direction, intensity, material
+    return direction, material
+
+
+def _unit_shading(angles, phi, anchor_dir, material, gbuffer, effects):
+    """Radiance ``(P, 3)`` of one image's light at unit intensity (the model is linear in the intensity)."""
+    direction, mat = _moved(angles, phi, anchor_dir, material, effects.specular)
+    return shade_light(gbuffer, DirectionalLight(direction, 1.0), mat, effects)
 
 
 def _image_residual(theta, phi, anchor_dir, anchor_int, observed, weights, gbuffer, material, effects):
     """Plain whitened residuals ``(P, 3)`` of one image."""
-    direction, intensity, mat = _unpack(theta, phi, anchor_dir, anchor_int, material, effects.specular)
-    model = intensity * shade_light(gbuffer, DirectionalLight(direction, 1.0), mat, effects)
-    return weights * (model - observed)
+    intensity = anchor_int * jnp.exp(theta[2:5])
+    shading = _unit_shading(theta[:2], phi, anchor_dir, material, gbuffer, effects)
+    return weights * (intensity * shading - observed)
+
+
+def _all_residuals(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effects):
+    """Plain whitened residuals ``(K, P, 3)``."""
+    return jax.vmap(lambda t, d, e, y, w: _image_residual(t, phi, d, e, y, w, gbuffer, anchor.material,
+                                                          effects))(theta, anchor.direction, anchor.intensity,
+                                                                    observed, weights)
 
 
 def _linearize(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effects):
-    """Residuals ``(K, P, 3)`` and Jacobians ``(K, P, 3, 5)``, ``(K, P, 3, S)`` at ``theta, phi``."""
+    """Residuals ``(K, P, 3)`` and Jacobians ``(K, P, 3, 5)``, ``(K, P, 3, S)`` at ``theta, phi``.
+
+    The intensity columns are analytic (the image is ``E_c * S_c``: ``d r_c / d log E_c = w E_c S_c``);
+    only the two tilts and the ``S`` material log-scales are forward-mode tangents through the shader (``2 +
+    S`` of them instead of ``5 + S``)."""
     def one(t, d, e, y, w):
-        fn = functools.partial(_image_residual, anchor_dir=d, anchor_int=e, observed=y, weights=w,
-                               gbuffer=gbuffer, material=anchor.material, effects=effects)
-        r = fn(t, phi)
-        jt, jp = jax.jacfwd(fn, argnums=(0, 1))(t, phi)
-        return r, jt, jp
+        shading, tangent = jax.linearize(
+            lambda a, p: _unit_shading(a, p, d, anchor.material, gbuffer, effects), t[:2], phi)
+        basis = jnp.eye(2 + phi.shape[0], dtype=shading.dtype)
+        tangents = jax.vmap(tangent, out_axes=-1)(basis[:, :2], basis[:, 2:])  # (P, 3, 2 + S)
+        scale = w * e * jnp.exp(t[2:5])  # (P, 3)
+        model = scale * shading
+        eye3 = jnp.eye(3, dtype=shading.dtype)
+        jt = jnp.concatenate([scale[..., None] * tangents[..., :2], model[..., None] * eye3], axis=-1)
+        return model - w * y, jt, scale[..., None] * tangents[..., 2:]
 
     return jax.vmap(one)(theta, anchor.direction, anchor.intensity, observed, weights)
 
 
 def _normal_equations(r, jt, jp, robust_w):
     """Blocks of ``J^T W J`` and ``J^T W r``: ``A (K, 5, 5)``, ``B (K, 5, S)``, ``C (S, S)``, ``g_t (K, 5)``,
-    ``g_p (S,)``."""
-    w = robust_w[..., None]
-    A = jnp.einsum("kpci,kpc,kpcj->kij", jt, robust_w, jt)
-    B = jnp.einsum("kpci,kpc,kpcj->kij", jt, robust_w, jp)
-    C = jnp.einsum("kpci,kpc,kpcj->ij", jp, robust_w, jp)
-    g_t = jnp.einsum("kpci,kpc->ki", jt * w, r)
-    g_p = jnp.einsum("kpci,kpc->i", jp * w, r)
-    return A, B, C, g_t, g_p
+    ``g_p (S,)``.
+
+    As one batched matrix product per image of the ``sqrt(W)``-scaled stacked Jacobian ``(K, 3 P, 5 + S)``:
+    on the CPU ~8x faster than three-operand einsums over ``(p, c)``."""
+    K = r.shape[0]
+    n = jt.shape[-1] + jp.shape[-1]
+    root_w = jnp.sqrt(robust_w).reshape(K, -1, 1)
+    scaled = jnp.concatenate([jt, jp], axis=-1).reshape(K, -1, n) * root_w
+    scaled_t = jnp.swapaxes(scaled, 1, 2)
+    full = scaled_t @ scaled  # (K, 5 + S, 5 + S)
+    g = (scaled_t @ (root_w * r.reshape(K, -1, 1)))[..., 0]
+    return full[:, :5, :5], full[:, :5, 5:], full[:, 5:, 5:].sum(axis=0), g[:, :5], g[:, 5:].sum(axis=0)
 
 
 def _damped_step(A, B, C, g_t, g_p, lam):
@@ -189,100 +231,137 @@ def _damped_step(A, B, C, g_t, g_p, lam):
     return d_theta, d_phi
 
 
-@functools.partial(jax.jit, static_argnames=("effects", "options"))
-def _solve(anchor: _Anchor, observed, weights, robust_w, gbuffer: GBuffer, effects: Effects,
-           options: PerImageOptions):
-    """One LM solve from the anchor (``theta = 0``) with fixed robust weights: ``theta, phi``, steps, and
-    whether it stopped on the tolerance."""
-    K = observed.shape[0]
-    S = 2 if effects.specular else 0
-    dtype = observed.dtype
-
-    def cost_of(theta, phi):
-        r = jax.vmap(lambda t, d, e, y, w: _image_residual(t, phi, d, e, y, w, gbuffer, anchor.material,
-                                                           effects))(theta, anchor.direction,
-                                                                     anchor.intensity, observed, weights)
-        return jnp.sum(robust_w * r * r)
-
-    theta0, phi0 = jnp.zeros((K, 5), dtype), jnp.zeros(S, dtype)
-
-    def cond(state):
-        _, _, _, _, step, done = state
-        return (step < options.max_steps) & ~done
-
-    def body(state):
-        theta, phi, lam, cost, step, _ = state
-        r, jt, jp = _linearize(theta, phi, anchor, observed, weights, gbuffer, effects)
-        A, B, C, g_t, g_p = _normal_equations(r, jt, jp, robust_w)
-        d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, lam)
-        # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks or n): far starts stay in range
-        bound = jnp.asarray(_STEP_BOUND, d_theta.dtype)
-        d_theta = jnp.clip(d_theta, -bound, bound)
-        d_phi = jnp.clip(d_phi, -1.0, 1.0)
-        new_theta, new_phi = theta + d_theta, phi + d_phi
-        new_cost = cost_of(new_theta, new_phi)
-        better = jnp.isfinite(new_cost) & (new_cost < cost)
-        # converged: the step changes the cost by less than rtol (taken or not: float round-off)
-        done = jnp.isfinite(new_cost) & (jnp.abs(cost - new_cost) <= options.rtol * cost)
-        theta = jnp.where(better, new_theta, theta)
-        phi = jnp.where(better, new_phi, phi)
-        lam = jnp.where(better, jnp.maximum(lam / 3.0, 1e-9), lam * 4.0)
-        return theta, phi, lam, jnp.where(better, new_cost, cost), step + 1, done | (lam > 1e10)
-
-    state = (theta0, phi0, jnp.asarray(1e-3, dtype), cost_of(theta0, phi0), jnp.array(0), jnp.array(False))
-    theta, phi, lam, _, steps, done = jax.lax.while_loop(cond, body, state)
-    return theta, phi, steps, done & (lam <= 1e10)
+def _advanced(anchor: _Anchor, theta, phi, effects: Effects) -> _Anchor:
+    """The anchor moved to ``theta, phi`` (the next solve starts there at ``theta = 0``)."""
+    directions, materials = jax.vmap(lambda t, d: _moved(t[:2], phi, d, anchor.material, effects.specular))(
+        theta, anchor.direction)
+    return _Anchor(directions, anchor.intensity * jnp.exp(theta[:, 2:5]),
+                   jax.tree_util.tree_map(lambda x: x[0], materials))
 
 
-@functools.partial(jax.jit, static_argnames=("effects",))
-def _assess(anchor: _Anchor, observed, weights, robust_w, gbuffer: GBuffer, effects: Effects):
-    """At the anchor: plain chi-square, and the sandwich covariance ``(5 K + S, 5 K + S)``."""
-    K = observed.shape[0]
-    S = 2 if effects.specular else 0
-    dtype = observed.dtype
-    r, jt, jp = _linearize(jnp.zeros((K, 5), dtype), jnp.zeros(S, dtype), anchor, observed, weights, gbuffer,
-                           effects)
-    A, B, C, _, _ = _normal_equations(r, jt, jp, robust_w)
-    score_w = (robust_w * r) ** 2  # meat: sum_i (w_i r_i)^2 J_i^T J_i
-    Am, Bm, Cm, _, _ = _normal_equations(r, jt, jp, score_w)
+class _State(eqx.Module):
+    """The carry of `_program`'s one loop (module docstring, **One program**)."""
 
-    def dense(A, B, C):
-        top = jax.scipy.linalg.block_diag(*[A[k] for k in range(K)])
-        if S == 0:
-            return top
-        Bf = B.reshape(5 * K, S)
-        return jnp.block([[top, Bf], [Bf.T, C]])
-
-    bread = dense(A, B, C)
-    meat = dense(Am, Bm, Cm)
-    bread_inv = jnp.linalg.pinv(bread, rtol=1e-10)
-    return jnp.sum(r * r), bread_inv @ meat @ bread_inv
-
-
-@functools.partial(jax.jit, static_argnames=("effects",))
-def _anchor_residuals(anchor: _Anchor, observed, weights, gbuffer: GBuffer, effects: Effects):
-    """Plain whitened residuals ``(K, P, 3)`` at the anchor."""
-    K = observed.shape[0]
-    dtype = observed.dtype
-    phi = jnp.zeros(2 if effects.specular else 0, dtype)
-    return jax.vmap(lambda d, e, y, w: _image_residual(jnp.zeros(5, dtype), phi, d, e, y, w, gbuffer,
-                                                       anchor.material, effects))(
-        anchor.direction, anchor.intensity, observed, weights)[:K]
+    anchor: _Anchor
+    theta: jnp.ndarray  # (K, 5) tilts and log intensities from the anchor
+    phi: jnp.ndarray  # (S,) log ks scale, log n from the anchor's material
+    lam: jnp.ndarray  # LM damping
+    round: jnp.ndarray  # IRLS round; == rounds: the assessment pass
+    step: jnp.ndarray  # LM step within the round
+    steps: jnp.ndarray  # LM steps over every round
+    converged: jnp.ndarray  # every finished round stopped on its tolerance
+    robust_w: jnp.ndarray  # (K, P, 3) IRLS weights of this round
+    sigma: jnp.ndarray  # robust residual scale (median over images and channels)
+    r: jnp.ndarray  # (K, P, 3) plain residuals at the current point (after the last iteration)
+    bread: tuple  # blocks A, B, C of J^T W J at the current point
+    meat: tuple  # blocks of sum (w_i r_i)^2 J_i^T J_i
+    history: jnp.ndarray  # (rounds, max_steps + 1) robust cost per step, NaN where unused
 
 
 def _robust_weights(r, valid, options: PerImageOptions, noise_known: bool):
-    """IRLS Huber weights ``(K, P, 3)`` of plain whitened residuals and the scale used (module docstring)."""
+    """IRLS weights ``(K, P, 3)`` of plain whitened residuals ``r`` and the median residual scale (module
+    docstring, **Robust loss**); jit-able."""
+    valid_f = valid.astype(r.dtype)
     if options.robust is None:
-        return valid.astype(r.dtype), 1.0
-    if noise_known:
-        sigma = 1.0
-    else:
-        sigma = 1.4826 * float(np.median(np.abs(np.asarray(r)[np.asarray(valid)])))
-        sigma = sigma if sigma > 0 else 1.0
-    c = options.robust_scale * sigma
+        return valid_f, jnp.asarray(1.0, r.dtype)
     a = jnp.abs(r)
-    w = jnp.where(a <= c, 1.0, c / jnp.maximum(a, 1e-30))
-    return w * valid, sigma
+    if noise_known:
+        sigma = jnp.ones((1, 1, 1), r.dtype)
+    elif options.robust_scope == "image":
+        sigma = 1.4826 * jnp.nanmedian(jnp.where(valid, a, jnp.nan), axis=1, keepdims=True)  # (K, 1, 3)
+    else:
+        sigma = 1.4826 * jnp.nanmedian(jnp.where(valid, a, jnp.nan)).reshape(1, 1, 1)
+    sigma = jnp.where(sigma > 0, sigma, 1.0)
+    c = options.robust_scale * sigma
+    huber = jnp.where(a <= c, 1.0, c / jnp.maximum(a, 1e-30)) * valid_f
+    typical = jnp.median(sigma)
+    # without a noise model each image and channel is whitened by its own scale (relative to the median, so
+    # the cost keeps its units): a dim image's residuals count as much as a bright one's
+    return huber * (typical / sigma) ** 2, typical
+
+
+def _block_dense(A, B, C):
+    """The dense ``(5 K + S)`` square matrix of block-arrow blocks ``A (K, 5, 5)``, ``B (K, 5, S)``, ``C``."""
+    K, n = A.shape[0], A.shape[1]
+    top = jnp.einsum("kij,kl->kilj", A, jnp.eye(K, dtype=A.dtype)).reshape(n * K, n * K)
+    if C.shape[0] == 0:
+        return top
+    Bf = B.reshape(n * K, C.shape[0])
+    return jnp.block([[top, Bf], [Bf.T, C]])
+
+
+@functools.partial(jax.jit, static_argnames=("effects", "options", "noise_known"))
+def _program(anchor: _Anchor, observed, weights, valid, gbuffer: GBuffer, effects: Effects,
+             options: PerImageOptions, noise_known: bool):
+    """The whole fit as one compiled program with one loop (module docstring, **One program**): every IRLS
+    round's LM solve, then one assessment pass at the solution. Returns ``(anchor, chi2, covariance (5 K + S,
+    5 K + S), sigma, steps, converged, history (rounds, max_steps + 1))``."""
+    K = observed.shape[0]
+    S = 2 if effects.specular else 0
+    dtype = observed.dtype
+    rounds = options.irls_rounds if options.robust is not None else 1
+    bound = jnp.asarray(_STEP_BOUND, dtype)
+
+    def body(s: _State) -> _State:
+        # the Jacobian at the current point; in the assessment pass (round == rounds) only its blocks count
+        r, jt, jp = _linearize(s.theta, s.phi, s.anchor, observed, weights, gbuffer, effects)
+        bread = _normal_equations(r, jt, jp, s.robust_w)
+        meat = _normal_equations(r, jt, jp, (s.robust_w * r) ** 2)
+        cost = jnp.sum(s.robust_w * r * r)
+        A, B, C, g_t, g_p = bread
+        d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, s.lam)
+        # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks or n): far starts stay in range
+        new_theta = s.theta + jnp.clip(d_theta, -bound, bound)
+        new_phi = s.phi + jnp.clip(d_phi, -1.0, 1.0)
+        new_r = _all_residuals(new_theta, new_phi, s.anchor, observed, weights, gbuffer, effects)
+        new_cost = jnp.sum(s.robust_w * new_r * new_r)
+        solving = s.round < rounds
+        better = solving & jnp.isfinite(new_cost) & (new_cost < cost)
+        # converged: the step changes the cost by less than rtol (taken or not: float round-off)
+        # (the rounds before the last only set the next round's weights: solved to reweight_rtol)
+        rtol = jnp.where(s.round == rounds - 1, options.rtol, max(options.rtol, options.reweight_rtol))
+        tolerance = jnp.isfinite(new_cost) & (jnp.abs(cost - new_cost) <= rtol * cost)
+        lam = jnp.where(better, jnp.maximum(s.lam / 3.0, 1e-9), s.lam * 4.0)
+        step = s.step + 1
+        row = jnp.minimum(s.round, rounds - 1)
+        history = s.history.at[row, s.step].set(jnp.where(solving, cost, s.history[row, s.step]))
+        history = history.at[row, step].set(jnp.where(solving, jnp.where(better, new_cost, cost),
+                                                      history[row, step]))
+        moved = _State(anchor=s.anchor, theta=jnp.where(better, new_theta, s.theta),
+                       phi=jnp.where(better, new_phi, s.phi), lam=lam, round=s.round, step=step,
+                       steps=s.steps + solving.astype(s.steps.dtype), converged=s.converged,
+                       robust_w=s.robust_w, sigma=s.sigma, r=jnp.where(better, new_r, r), bread=bread,
+                       meat=meat, history=history)
+        finished = solving & (tolerance | (step >= options.max_steps) | (lam > 1e10))
+
+        def next_round(m: _State) -> _State:
+            # re-anchor at the solution (theta = 0 there) and re-weight from its residuals
+            robust_w, sigma = _robust_weights(m.r, valid, options, noise_known)
+            return dataclasses.replace(
+                m, anchor=_advanced(m.anchor, m.theta, m.phi, effects), theta=jnp.zeros_like(m.theta),
+                phi=jnp.zeros_like(m.phi), lam=jnp.asarray(1e-3, dtype), round=m.round + 1,
+                step=jnp.zeros_like(m.step), converged=m.converged & tolerance & (lam <= 1e10),
+                robust_w=robust_w, sigma=sigma)
+
+        after = jax.lax.cond(finished, next_round, lambda m: m, moved)
+        # the assessment pass ends the loop (round past the last)
+        return dataclasses.replace(after, round=jnp.where(solving, after.round, rounds + 1))
+
+    K5 = (K, 5)
+    zero_blocks = (jnp.zeros((K, 5, 5), dtype), jnp.zeros((K, 5, S), dtype), jnp.zeros((S, S), dtype),
+                   jnp.zeros(K5, dtype), jnp.zeros(S, dtype))
+    state = _State(anchor=anchor, theta=jnp.zeros(K5, dtype), phi=jnp.zeros(S, dtype),
+                   lam=jnp.asarray(1e-3, dtype), round=jnp.array(0), step=jnp.array(0), steps=jnp.array(0),
+                   converged=jnp.array(True), robust_w=valid.astype(dtype), sigma=jnp.asarray(1.0, dtype),
+                   r=jnp.zeros_like(observed), bread=zero_blocks, meat=zero_blocks,
+                   history=jnp.full((rounds, options.max_steps + 1), jnp.nan, dtype))
+    s = jax.lax.while_loop(lambda s: s.round <= rounds, body, state)
+    A, B, C, _, _ = s.bread
+    Am, Bm, Cm, _, _ = s.meat
+    bread_inv = jnp.linalg.pinv(_block_dense(A, B, C), rtol=1e-10)
+    covariance = bread_inv @ _block_dense(Am, Bm, Cm) @ bread_inv
+    chi2 = jnp.sum(jnp.where(valid, s.r * s.r, 0.0))
+    return s.anchor, chi2, covariance, s.sigma, s.steps, s.converged, s.history
 
 
 def initial_lights(normals: np.ndarray, observed: np.ndarray, valid: np.ndarray
@@ -338,23 +417,8 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
     dtype = observed.dtype
     anchor = _Anchor(jnp.asarray(initial[0], dtype), jnp.asarray(initial[1], dtype),
                      jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), material))
-    robust_w = valid.astype(dtype)
-    steps, converged, sigma = 0, True, 1.0
-    rounds = options.irls_rounds if options.robust is not None else 1
-    for round_ in range(rounds + (1 if options.robust is not None else 0)):
-        if round_ > 0 or options.robust is None:
-            r = _anchor_residuals(anchor, observed, weights, gbuffer, effects)
-            robust_w, sigma = _robust_weights(r, valid, options, noise_known)
-        if round_ == rounds:
-            break
-        theta, phi, taken, done = _solve(anchor, observed, weights, robust_w, gbuffer, effects, options)
-        steps += int(taken)
-        converged &= bool(done)
-        directions, intensities, mat = jax.vmap(
-            functools.partial(_unpack, phi=phi, material=anchor.material, specular=effects.specular))(
-            theta, anchor_dir=anchor.direction, anchor_int=anchor.intensity)
-        anchor = _Anchor(directions, intensities, jax.tree_util.tree_map(lambda x: x[0], mat))
-    chi2, covariance = _assess(anchor, observed, weights, robust_w, gbuffer, effects)
+    anchor, chi2, covariance, sigma, steps, converged, history = _program(
+        anchor, observed, weights, valid, gbuffer, effects, options, bool(noise_known))
     covariance = np.asarray(covariance, np.float64)
     K = observed.shape[0]
     local = np.diagonal(covariance)[:5 * K].reshape(K, 5)
@@ -372,13 +436,16 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
             "identifiable; the fitted intensities carry one unknown global scale per channel)",)
     if not effects.specular:
         held += ("material.ks, shininess: no specular term traced",)
+    history = np.asarray(history, np.float64).reshape(-1)
     return PerImageResult(
         directions=np.asarray(anchor.direction, np.float64), intensities=intensities,
         direction_std_deg=np.degrees(np.sqrt(np.maximum(local[:, 0] + local[:, 1], 0.0))),
         intensity_std=intensities * np.sqrt(np.maximum(local[:, 2:5], 0.0)), material=material_out,
         ks_scale=ks_scale, ks_scale_std=ks_scale_std, shininess=shininess, shininess_std=shininess_std,
         covariance=covariance, chi2=float(chi2), ndata=int(np.count_nonzero(np.asarray(valid))),
-        sigma=float(sigma), steps=steps, converged=converged, time_s=time.perf_counter() - start, held=held)
+        sigma=float(sigma), steps=int(steps), converged=bool(converged), time_s=time.perf_counter() - start,
+        held=held, noise_known=bool(noise_known), robust=options.robust, specular=bool(effects.specular),
+        history=history[np.isfinite(history)])
 
 
 def capture_per_image_inputs(capture, *, pixel_stride: int = 1, edge_band: int = 1):
@@ -431,3 +498,91 @@ def fit_capture_per_image(capture, *, options: PerImageOptions = PerImageOptions
                       specular_model=capture.specular_model, shading="pixel", albedo="constant")
     return fit_per_image_lights(gbuffer, observed, weights, material, effects, options=options,
                                 noise_known=noise_known)
+
+
+#: Relative standard error of ``n`` above which the highlight is said not to constrain it (as the engine).
+_LOOSE_SHININESS = 0.5
+
+
+def per_image_fit_result(result: PerImageResult, view_names, *, precision: str = "f32",
+                         accept_chi2: float | None = None):
+    """The per-image fit as a `lightfit.result.FitResult`, so that `lightfit.report` and the command's
+    outputs serve it: ``rig.lights[k]`` is image ``k``'s light (``light_views[k]`` its name), the ambient is
+    0 (none traced), the material the shared fitted one.
+
+    Entries (``names``): per image ``lights[k].direction.u/.v`` (tilts, value 0, std in degrees) and
+    ``lights[k].intensity.r/g/b``; then ``material.ks_scale`` and ``material.shininess`` when a specular lobe
+    is fitted. ``covariance`` is `PerImageResult.covariance` (local units: tilts in radians, log intensities,
+    log ks scale, log n). **Verdict**, as the engine's (`lightfit.options.FitOptions.accept_chi2`): a success
+    when every LM solve stopped on its tolerance and, with a noise model and no robust loss, the reduced
+    chi-square is within the 99.9% point of its degrees of freedom (or ``accept_chi2``); under the robust
+    loss or without a noise model the chi-square is reported, not judged.
+    """
+    from lightfit.options import FitOptions
+    from lightfit.result import FitResult
+    from lightfit.scene import AmbientLight, LightRig
+    from lightfit.uncertainty import correlation_of
+
+    names_of_views = tuple(str(name) for name in view_names)
+    K = result.directions.shape[0]
+    if len(names_of_views) != K:
+        raise InvalidSceneError(f"per-image fit: {K} lights but {len(names_of_views)} view names")
+    names, values, std = [], [], []
+    local = np.sqrt(np.maximum(np.diagonal(result.covariance), 0.0))
+    for k in range(K):
+        names += [f"lights[{k}].direction.u", f"lights[{k}].direction.v"]
+        values += [0.0, 0.0]
+        std += list(np.degrees(local[5 * k:5 * k + 2]))
+        names += [f"lights[{k}].intensity.{c}" for c in "rgb"]
+        values += list(result.intensities[k])
+        std += list(result.intensity_std[k])
+    if result.specular:
+        names += ["material.ks_scale", "material.shininess"]
+        values += [result.ks_scale, result.shininess]
+        std += [result.ks_scale_std, result.shininess_std]
+    std = np.asarray(std, np.float64)
+    constrained = np.isfinite(std) & (np.diagonal(result.covariance) > 0)
+    nvarys = len(names)
+    nfree = max(result.ndata - nvarys, 1)
+    reduced = result.chi2 / nfree
+    options = FitOptions(accept_chi2=accept_chi2)
+    limit = float(options.reduced_chi2_limit(nfree))
+    judged = result.noise_known and result.robust is None
+    flags = []
+    loose_n = result.specular and (not constrained[-1]
+                                   or result.shininess_std > _LOOSE_SHININESS * result.shininess)
+    if loose_n:
+        flags.append(f"no highlight visible: shininess not constrained (n = {result.shininess:.3g}, relative "
+                     f"standard error {result.shininess_std / max(result.shininess, 1e-12):.2g})")
+    loose = [name for name, ok in zip(names, constrained, strict=True) if not ok and "shininess" not in name]
+    if loose:
+        flags.append("not constrained by the data: " + ", ".join(loose))
+    if result.noise_known and reduced > limit:
+        flags.append(f"reduced chi-square is {reduced:.2f} with a known noise model: the model does not "
+                     "explain the photos (a non-Phong surface, interreflection, miscalibrated normals?)")
+    if not result.converged:
+        status, success = "stopped at max_steps without converging", False
+    elif judged and reduced > limit:
+        status, success = (f"inadequate: reduced chi-square {reduced:.3g} with a known noise model (accepted "
+                           f"up to {limit:.3g}): the data contradict the fitted lights and material"), False
+    else:
+        status, success = "converged", True
+    held = result.held + (
+        "one directional light per image (rig.per_image): lights[k] lights image k only; the material is "
+        "shared by every image; no ambient term",)
+    if result.robust is not None:
+        held += (f"robust loss {result.robust}: residuals beyond {result.sigma:.3g} x the robust scale are "
+                 "down-weighted (chi-square and covariance are the plain chi-square and the sandwich "
+                 "estimate)",)
+    rig = LightRig([DirectionalLight(d, e) for d, e in zip(result.directions, result.intensities,
+                                                           strict=True)], AmbientLight(0.0))
+    return FitResult(
+        rig=rig, material=result.material, names=tuple(names), values=np.asarray(values, np.float64),
+        std=std, constrained=constrained, covariance=result.covariance,
+        correlation=correlation_of(result.covariance),
+        direction_std_deg=tuple(float(s) for s in result.direction_std_deg), cost=0.5 * result.chi2,
+        chi2=result.chi2, reduced_chi2=reduced, ndata=result.ndata, nfree=nfree, status=status,
+        success=success, steps=result.steps, starts=1, flags=tuple(flags), held=held, time_s=result.time_s,
+        solver="lm (block-arrow Schur complement, per-image lights)", linear_solver="lu", precision=precision,
+        noise_known=result.noise_known, history=result.history,
+        misfit_ratio=reduced if result.noise_known else float("nan"), light_views=names_of_views)

@@ -134,7 +134,8 @@ def fit_report(result: FitResult, *, truth: LightRig | None = None, truth_materi
               "[[Lights]]"]
     for index, light in enumerate(result.rig.lights):
         prefix = f"lights[{index}]"
-        lines.append(f"    {prefix}: {light.kind}")
+        lit = f" (image {result.light_views[index]} only)" if result.light_views else ""
+        lines.append(f"    {prefix}: {light.kind}{lit}")
         if isinstance(light, DirectionalLight):
             sigma = result.direction_std_deg[index]
             u = result.names.index(f"{prefix}.direction.u")
@@ -314,6 +315,8 @@ def _light_json(result: FitResult, index: int, light) -> dict:
     """One fitted light for people: unit direction or position, standard errors, held attributes."""
     prefix = f"lights[{index}]"
     out: dict = {"kind": light.kind}
+    if result.light_views:  # one light per image: the image it lights
+        out["image"] = result.light_views[index]
     if isinstance(light, DirectionalLight):
         u = result.names.index(f"{prefix}.direction.u")
         sigma = result.direction_std_deg[index]

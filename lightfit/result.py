@@ -71,6 +71,8 @@ class FitResult:
             neighbouring pixels); ~1 when the model explains the photos.
         rig_evidence: when the rig was chosen by the fit (``kinds="auto"``), the evidence for each light
             added and why the next one was not, in words (`lightfit.fitting.choose_rig`).
+        light_views: with one light per image (`lightfit.photometric.per_image_fit_result`), the name of the
+            image each light lights (``rig.lights[k]`` lights image ``light_views[k]`` only); else empty.
     """
 
     rig: LightRig
@@ -101,6 +103,7 @@ class FitResult:
     history: np.ndarray | None = None
     misfit_ratio: float = float("nan")
     rig_evidence: tuple[str, ...] = ()
+    light_views: tuple[str, ...] = ()
 
     @property
     def nvarys(self) -> int:

@@ -280,6 +280,14 @@ def read_capture(path: str | os.PathLike) -> Capture:
     rig_spec, ambient, initial_ambient = _read_rig_spec(top["rig"])
     environment, initial_environment = _read_environment_spec(top["rig"])
     per_image = top["rig"]["per_image"].boolean() if top["rig"].has("per_image") else False
+    if per_image and (tuple(spec.kind for spec in rig_spec) != ("directional",) or ambient
+                      or environment is not None):
+        kinds = ", ".join(spec.kind for spec in rig_spec) or "none"
+        raise top["rig"]["per_image"].error(
+            "one light per image with a shared material (photometric stereo, lightfit.photometric) needs "
+            "rig.lights = [one directional light], rig.ambient false and no rig.environment; got lights ["
+            f"{kinds}], ambient {str(ambient).lower()}, environment "
+            f"{'none' if environment is None else environment}")
     fit = {"shininess": True, "ks": False, "albedo_scale": False}
     if top.has("fit"):
         fit_node = top["fit"]
@@ -302,6 +310,14 @@ def read_capture(path: str | os.PathLike) -> Capture:
         views = _read_views_from_transforms(top["cameras"], root, noise)
     else:
         views = _read_views_from_scene(top["images"], root, noise)
+    if per_image and mesh is not None:
+        for index, view in enumerate(views[1:], start=1):
+            if not view.camera.same_as(views[0].camera, atol=1e-6):
+                where = (f"{label}: images[{index}].camera" if top.has("images")
+                         else f"{resolve_inside(top['cameras'], root)[0]}: frames[{index}]")
+                raise CaptureError(f"{where}: rig.per_image (one light per image, shared material) needs "
+                                   "every image taken by one camera (one G-buffer); this camera differs "
+                                   "from the first")
     normal_map = None
     if mesh is None:
         if top.has("cameras"):

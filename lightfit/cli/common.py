@@ -97,10 +97,12 @@ def add_solver_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--max-steps", type=positive_int, default=100, help="solver step cap (default 100)")
     group.add_argument("--starts", type=positive_int, default=4,
                        help="closed-form starts solved in parallel (default 4)")
-    group.add_argument("--robust", choices=ROBUST, default="none",
-                       help="robust loss on whitened residuals: none (default), huber or cauchy")
+    group.add_argument("--robust", choices=ROBUST, default=None,
+                       help="robust loss on whitened residuals: none (default; huber for a capture with "
+                            "rig.per_image), huber or cauchy")
     group.add_argument("--pixel-fraction", type=fraction, default=1.0,
-                       help="fit a random fraction of the usable pixels (default 1)")
+                       help="fit a random fraction of the usable pixels (default 1; with rig.per_image every "
+                            "round(1/F)-th pixel)")
     group.add_argument("--seed", type=int, default=0, help="seed of the starts and pixel subsampling")
     group.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
                        help="force cast shadows on (--shadows) or off (--no-shadows); default: the capture's "

@@ -83,6 +83,7 @@ class FitSettings:
     max_steps: int = 100
     starts: int = 4
     robust: str | None = None
+    per_image_robust: str | None = "huber"  # the loss of a rig.per_image capture (`fit_per_image_capture`)
     pixel_fraction: float = 1.0
     seed: int = 0
     shadows: bool | None = None
@@ -90,14 +91,15 @@ class FitSettings:
 
     @classmethod
     def from_args(cls, args, out: Path) -> FitSettings:
-        robust = getattr(args, "robust", "none")
+        robust = getattr(args, "robust", None)  # None: not given (each fit's default)
         return cls(out=out, rig=parse_rig(args.rig) if getattr(args, "rig", None) is not None else None,
                    per_image=getattr(args, "per_image", False), batch=getattr(args, "batch", False),
                    plots=args.plots, overwrite=args.overwrite,
                    precision=args.precision, solver=getattr(args, "solver", "lm"),
                    linear_solver=getattr(args, "linear_solver", "cholesky"),
                    max_steps=getattr(args, "max_steps", 100), starts=getattr(args, "starts", 4),
-                   robust=None if robust == "none" else robust,
+                   robust=None if robust in (None, "none") else robust,
+                   per_image_robust="huber" if robust is None else (None if robust == "none" else robust),
                    pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0),
                    shadows=getattr(args, "shadows", None), export_env=getattr(args, "export_env", False))
 
@@ -162,9 +164,12 @@ def result_extra(capture, path: Path, name: str, view, settings: FitSettings, ti
                     "views": [v.name for v in capture.views] if view is None else [view.name],
                     "rig_kinds": ("auto" if settings.rig == "auto"
                                   else list(settings.rig or capture.rig_kinds)),
-                    "rig_overridden": settings.rig is not None},
+                    "rig_overridden": settings.rig is not None,
+                    "per_image_lights": bool(capture.per_image_lights)},
         "options": {"solver": settings.solver, "linear_solver": settings.linear_solver,
-                    "max_steps": settings.max_steps, "starts": settings.starts, "robust": settings.robust,
+                    "max_steps": settings.max_steps, "starts": settings.starts,
+                    "robust": (settings.per_image_robust if shared_material_fit(capture, settings)
+                               else settings.robust),
                     "pixel_fraction": settings.pixel_fraction, "seed": settings.seed,
                     "per_image": settings.per_image, "precision": settings.precision,
                     "shadows": settings.shadows},
@@ -177,7 +182,14 @@ def report_text(result, path: Path, view, truth) -> str:
     from lightfit.report import fit_report
 
     where = os.path.abspath(path) + ("" if view is None else f"  (image {view.name})")
-    return f"capture: {where}\n" + fit_report(result, truth=None if truth is None else truth.rig) + "\n"
+    rig = None if truth is None else truth.rig
+    if truth is not None and result.light_views:  # one light per image: compare with each image's true light
+        from lightfit.capture.diligent import PER_IMAGE_TRUTH_KEY, per_image_truth
+        from lightfit.scene import AmbientLight, LightRig
+
+        rig = (LightRig(per_image_truth(truth), AmbientLight(0.0)) if truth.extra.get(PER_IMAGE_TRUTH_KEY)
+               else None)
+    return f"capture: {where}\n" + fit_report(result, truth=rig) + "\n"
 
 
 def write_result_folder(folder: Path, capture, result, views, extra: dict, report: str, title: str,
@@ -193,7 +205,12 @@ def write_result_folder(folder: Path, capture, result, views, extra: dict, repor
         try:
             from lightfit import plots as figures
 
-            panels = figures.view_panels(capture, result, views)
+            if result.light_views:  # one light per image: each view with its own light
+                panels = per_light_panels(capture, result, views)
+                if len(views) > len(panels):
+                    title = f"{title} (first {len(panels)} of {len(views)} views)"
+            else:
+                panels = figures.view_panels(capture, result, views)
             figures.save_fit_figure(folder / FIT_FIGURE, panels, title=title)
             figures.save_convergence_figure(folder / CONVERGENCE_FIGURE, result.history,
                                             title=f"{title}: {result.solver}, {result.status}")
@@ -214,6 +231,43 @@ def export_environment(folder: Path, result) -> None:
     from lightfit.report import environment_json
 
     write_environment(folder, result.rig.environment, std=environment_json(result)["coefficients_std"])
+
+
+def shared_material_fit(capture, settings: FitSettings) -> bool:
+    """Whether ``capture`` is fitted by the per-image-lights solver: it declares ``rig.per_image`` (one
+    directional light per image, shared material) and ``--per-image`` (independent fits) was not asked."""
+    return bool(capture.per_image_lights) and not settings.per_image
+
+
+def fit_per_image_capture(capture, settings: FitSettings):
+    """A ``rig.per_image`` capture: every image's light and the shared specular material fitted jointly
+    (`lightfit.photometric.fit_capture_per_image`), as a `FitResult` (`per_image_fit_result`). The loss is
+    ``settings.per_image_robust`` (Huber unless ``--robust none``); ``--pixel-fraction F`` keeps every
+    ``round(1 / F)``-th usable pixel; ``--max-steps`` caps each LM solve."""
+    from lightfit.photometric import PerImageOptions, fit_capture_per_image, per_image_fit_result
+    from lightfit.scene import InvalidSceneError
+
+    if settings.rig is not None:
+        raise InvalidSceneError("rig.per_image: the capture fits one directional light per image; --rig "
+                                "cannot change it")
+    options = PerImageOptions(robust=settings.per_image_robust, max_steps=settings.max_steps)
+    stride = max(1, round(1.0 / settings.pixel_fraction))
+    result = fit_capture_per_image(capture, options=options, pixel_stride=stride)
+    return per_image_fit_result(result, [view.name for view in capture.views], precision=settings.precision)
+
+
+def per_light_panels(capture, result, views):
+    """``fit.png`` panels of a per-image-lights result: each view rendered with its own light only (at most
+    `lightfit.plots.MAX_ROWS` views; the rest are said in the title)."""
+    from lightfit import plots as figures
+    from lightfit.scene import LightRig
+
+    panels = []
+    for view in views[:figures.MAX_ROWS]:
+        k = list(capture.views).index(view)
+        own = dataclasses.replace(result, rig=LightRig([result.rig.lights[k]], result.rig.ambient))
+        panels.extend(figures.view_panels(capture, own, [view]))
+    return panels
 
 
 @dataclasses.dataclass
@@ -256,8 +310,11 @@ def fit_capture(path: Path, name: str, settings: FitSettings, console: Console,
         kinds = settings.rig if settings.rig is not None else capture.rig_kinds
         fit_start = time.perf_counter()
         try:
-            fitted = lightfit.fit(capture, kinds=kinds, options=settings.options(),
-                                  per_image=settings.per_image)
+            if shared_material_fit(capture, settings):
+                fitted = fit_per_image_capture(capture, settings)
+            else:
+                fitted = lightfit.fit(capture, kinds=kinds, options=settings.options(),
+                                      per_image=settings.per_image)
         except Exception as error:  # noqa: BLE001 - reported below; the batch goes on
             fitted = error
         fit_s = time.perf_counter() - fit_start
@@ -328,7 +385,8 @@ def solve_together(dirs: Sequence[Path], names: Sequence[str], settings: FitSett
             try:
                 check_target(settings.out / name, settings.overwrite)
                 capture, truth = read_capture(Path(path)), read_truth_if_present(Path(path))
-                read[index] = (capture, truth, time.perf_counter() - start)
+                if not shared_material_fit(capture, settings):  # a rig.per_image capture is its own solve
+                    read[index] = (capture, truth, time.perf_counter() - start)
             except (CaptureError, OutputExists):
                 pass  # fit_capture reads it again and reports the error in batch order
             progress.advance()
