@@ -1,10 +1,10 @@
 """Real photographs: the DiLiGenT ``ball`` (32 images, /work/shared/data/diligent_ball or ``--data``).
 
 Imports the DiLiGenT folder into a capture (``lightfit import diligent``), fits one directional light per
-image with the shared Blinn-Phong material (`lightfit.photometric.fit_capture_per_image`: Huber IRLS, every
-``--stride``-th mask pixel, 1-pixel silhouette band left out), and in the same run the plain Lambertian
-least-squares baseline (per image and channel ``y = n . b`` on the ground-truth normals, the brightest 5% and
-darkest 30% of the image's pixels left out). Per image: the direction error against the calibrated lights
+image with the shared Blinn-Phong material (`lightfit.photometric.fit_capture_per_image`: Huber IRLS with a
+residual scale per image and channel, every ``--stride``-th mask pixel, 1-pixel silhouette band left out),
+and in the same run the plain Lambertian least-squares baseline (per image and channel ``y = n . b`` on the
+ground-truth normals, the brightest 5% and darkest 30% of the image's pixels left out). Per image: the direction error against the calibrated lights
 (degrees) and the relative RGB intensity error ``|s * E - E_true| / |E_true|`` after one global scale per
 color channel ``s`` (the albedo's color, which no photo separates from the lights' color). No rotation is
 fitted to the calibrated lights; the floor analysis beside the figures reports what remains after the single
@@ -113,12 +113,26 @@ def main():
     base_s = time.perf_counter() - started
 
     options = PerImageOptions()
+    load_before = load_average()
+    compile_times = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "programs": 0}
+    events = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+              "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+              "/jax/core/compile/backend_compile_duration": "compile"}
+
+    def on_duration(event, duration, **kwargs):
+        if event in events:
+            compile_times[events[event]] += duration
+            compile_times["programs"] += event.endswith("backend_compile_duration")
+
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
     started = time.perf_counter()
     first = fit_capture_per_image(capture, options=options, pixel_stride=args.stride)
     first_s = time.perf_counter() - started
+    first_compile = dict(compile_times)
     started = time.perf_counter()
     result = fit_capture_per_image(capture, options=options, pixel_stride=args.stride)
     steady_s = time.perf_counter() - started
+    load_after = load_average()
     assert np.allclose(first.directions, result.directions)
 
     rows = []
@@ -146,13 +160,19 @@ def main():
         "",
         f"Machine: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
         f"jax {jax.__version__}; {pixels} pixels per image (every {args.stride}th mask pixel, 1-px "
-        "silhouette band out), float32.",
-        f"Fit: first call {first_s:.1f} s (compilation included), steady state {steady_s:.1f} s "
-        f"({result.steps} LM steps over {options.irls_rounds} IRLS rounds, converged: {result.converged}); "
-        f"baseline {base_s:.2f} s; import + read {read_s:.1f} s.",
+        "silhouette band out), float32. Load average (1, 5, 15 min) before the fits: "
+        f"{load_before}; after: {load_after} (2-core CPU shared with other jobs).",
+        f"Fit: first call {first_s:.1f} s (compilation included: tracing {first_compile['trace']:.1f} s, "
+        f"lowering {first_compile['lower']:.1f} s, XLA compilation {first_compile['compile']:.1f} s of "
+        f"{first_compile['programs']} programs), steady state {steady_s:.1f} s ({result.steps} LM steps over "
+        f"{options.irls_rounds} IRLS rounds, converged: {result.converged}); baseline {base_s:.2f} s; import "
+        f"+ read {read_s:.1f} s.",
+        f"Options: Huber scale {options.robust_scale} sigma, per-image/channel scale "
+        f"(robust_scope={options.robust_scope!r}), rtol {options.rtol:g} (rounds before the last "
+        f"{options.reweight_rtol:g}).",
         f"Shared material: ks scale {result.ks_scale:.3g} x 0.1, Blinn n = {result.shininess:.0f}; robust "
-        f"scale sigma = {result.sigma:.3g} (linear units); plain chi2 = {result.chi2:.4g} over "
-        f"{result.ndata} residuals.",
+        f"scale sigma = {result.sigma:.3g} (linear units, median over images and channels); plain chi2 = "
+        f"{result.chi2:.4g} over {result.ndata} residuals.",
         "",
         "| method | dir mean (deg) | dir median | dir max | int median (%) | int p90 (%) | int max (%) "
         "| per-channel median / p90 (%) | dir after best rotation (deg) |",

@@ -15,15 +15,28 @@ intensities) touch one image only; the ``S`` shared parameters (log ``ks`` scale
 Levenberg-Marquardt's normal equations are therefore block-arrow: per image ``A_k`` (5 x 5) and ``B_k`` (5 x
 S), and ``C`` (S x S). Each step eliminates the lights (Schur complement ``C - sum_k B_k^T A_k^-1 B_k``),
 solves the ``S x S`` system, and back-substitutes every light independently: ``O(K)`` work, vmapped over the
-images, one compiled program. Jacobians are forward-mode through the shader (7 tangents per image).
+images. The image is linear in its intensity, so the three intensity columns of the Jacobian are analytic;
+only the two tilts and the ``S`` material parameters are forward-mode tangents through the shader. The blocks
+are one batched matrix product per image of the ``sqrt(W)``-scaled stacked Jacobian.
+
+**One program.** Every IRLS round and the final assessment run in one ``while_loop`` of one compiled
+program (`_program`): an iteration linearizes at the current point, takes a damped step and evaluates the
+cost there; when a round's solve stops, a ``cond`` re-anchors the parameterization at its solution and
+recomputes the robust weights from its residuals; one last pass at the solution keeps the normal-equation
+blocks for the covariance. The shader is traced twice (its linearization and one residual evaluation), and
+the program compiles once per shape.
 
 **Robust loss (IRLS).** The residuals are the photos' whitened differences (``weights`` as in
 `lightfit.problem.Problem`; 1 without a noise model). With ``robust="huber"`` the fit is the Huber
-M-estimate, solved by iteratively re-weighted least squares: the residual scale ``sigma`` is 1.4826 x the
-median absolute residual (1 when the noise is known), residuals beyond ``robust_scale * sigma`` are
-down-weighted by ``robust_scale * sigma / |r|``, and the weights are recomputed from the converged solution
-for ``irls_rounds`` rounds. That is what makes attached-shadow terminators, unmodelled gloss and inter-
-reflections outliers rather than bias; nothing here is tuned to one object.
+M-estimate, solved by iteratively re-weighted least squares: the first round is plain least squares; after
+each round the residual scale ``sigma`` is 1.4826 x the median absolute residual, **per image and color
+channel** without a noise model (``robust_scope="image"``; 1 when the noise is known), residuals beyond
+``robust_scale * sigma`` are down-weighted by ``robust_scale * sigma / |r|``, and each image and channel is
+whitened by its own ``sigma`` (an unknown noise level per photo: a dim photo's residuals then count as much
+as a bright one's in the shared material, and one pooled scale does not make the Huber transition depend on
+the photo's brightness). The rounds before the last are solved to ``reweight_rtol`` (their solutions only
+set the next weights), the last to ``rtol``. That is what makes attached-shadow terminators, unmodelled gloss
+and inter-reflections outliers rather than bias; nothing here is tuned to one object.
 
 **Statistics.** ``chi2`` is the sum of the plain whitened squared residuals (no robust weights). The
 covariance is the sandwich estimate ``H^-1 M H^-1`` with ``H = J^T W J`` (``W`` the robust weights) and
@@ -71,7 +84,7 @@ class PerImageOptions:
     """
 
     robust: str | None = "huber"
-    robust_scale: float = 2.0
+    robust_scale: float = 3.0  # as the engine's `lightfit.options.FitOptions.robust_scale`
     irls_rounds: int = 3
     max_steps: int = 100
     rtol: float = 1e-5
@@ -104,7 +117,7 @@ class PerImageResult:
         covariance: ``(5 K + S, 5 K + S)`` sandwich covariance of the local parameters (per image: two tangent
             angles in radians, three log intensities; then log ks scale, log n).
         chi2: plain whitened chi-square at the solution; ndata: residuals that count; sigma: the robust
-            residual scale of the last round.
+            residual scale of the last round (the median over images and channels with a per-image scale).
         steps: LM steps over every round; converged: every solve stopped on its tolerance; time_s: wall time.
         held: what is held, in words.
         noise_known: the weights whiten by a calibrated noise model; robust: the loss (``None``, ``"huber"``);
@@ -219,10 +232,10 @@ def _damped_step(A, B, C, g_t, g_p, lam):
     """LM step of the block-arrow system with Marquardt damping ``lam * diag``, by the Schur complement."""
     eye5 = jnp.eye(A.shape[-1], dtype=A.dtype)
     Ad = A + lam * (A * eye5) + 1e-12 * eye5
-    A_inv_g = jnp.linalg.solve(Ad, g_t[..., None])[..., 0]  # (K, 5)
+    solved = jnp.linalg.solve(Ad, jnp.concatenate([g_t[..., None], B], axis=-1))  # one batched solve
+    A_inv_g, A_inv_B = solved[..., 0], solved[..., 1:]  # (K, 5), (K, 5, S)
     if C.shape[0] == 0:
         return -A_inv_g, jnp.zeros(0, A.dtype)
-    A_inv_B = jnp.linalg.solve(Ad, B)  # (K, 5, S)
     eyeS = jnp.eye(C.shape[0], dtype=C.dtype)
     schur = C + lam * (C * eyeS) + 1e-12 * eyeS - jnp.einsum("kis,kit->st", B, A_inv_B)
     rhs = -g_p + jnp.einsum("kis,ki->s", B, A_inv_g)
