@@ -2,14 +2,15 @@
 
 Imports the DiLiGenT folder into a capture (``lightfit import diligent``), fits one directional light per
 image with the shared Blinn-Phong material (`lightfit.photometric.fit_capture_per_image`: Huber IRLS with a
-residual scale per image and channel, every ``--stride``-th mask pixel, 1-pixel silhouette band left out),
-and in the same run the plain Lambertian least-squares baseline (per image and channel ``y = n . b`` on the
+residual scale per image and channel, every ``--stride``-th mask pixel, 1-pixel silhouette band left out), and
+in the same run the plain Lambertian least-squares baseline (per image and channel ``y = n . b`` on the
 ground-truth normals, the brightest 5% and darkest 30% of the image's pixels left out). Per image: the
-direction error against the calibrated lights (degrees) and the relative RGB intensity error
-``|s * E - E_true| / |E_true|`` after one global scale per color channel ``s`` (the albedo's color, which no photo separates from the lights' color). No rotation is
-fitted to the calibrated lights; the floor analysis beside the figures reports what remains after the single
-best rotation (a global rotation of all lights is not identifiable from Lambertian shading, so part of the
-error is the dataset's own normal map against its light frame).
+direction error against the calibrated lights (degrees) and the relative RGB intensity error ``|s * E -
+E_true| / |E_true|`` after one global scale per color channel ``s`` (the albedo's color, which no photo
+separates from the lights' color). No rotation is fitted to the calibrated lights; the floor analysis beside
+the figures reports what remains after the single best rotation (a global rotation of all lights is not
+identifiable from Lambertian shading, so part of the error is the dataset's own normal map against its light
+frame).
 
     python benchmarks/real_diligent.py [--data DIR] [--stride 8]
 
