@@ -93,6 +93,7 @@ def test_fit_runs_the_per_image_solver_and_recovers_the_lights(capture_dir, tmp_
     assert data["options"]["robust"] is None
     report = (folder / "report.txt").read_text()
     assert "lights[4]: directional (image" in report and "vs truth: direction error" in report
+    assert "true intensities x (" in report  # compared in the fit's gauge (albedo x intensity)
     assert "one directional light per image" in report and "converged" in printed
 
 

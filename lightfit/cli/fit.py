@@ -183,13 +183,34 @@ def report_text(result, path: Path, view, truth) -> str:
 
     where = os.path.abspath(path) + ("" if view is None else f"  (image {view.name})")
     rig = None if truth is None else truth.rig
+    note = ""
     if truth is not None and result.light_views:  # one light per image: compare with each image's true light
-        from lightfit.capture.diligent import PER_IMAGE_TRUTH_KEY, per_image_truth
-        from lightfit.scene import AmbientLight, LightRig
+        rig, note = per_image_truth_rig(result, truth)
+    return f"capture: {where}\n{note}" + fit_report(result, truth=rig) + "\n"
 
-        rig = (LightRig(per_image_truth(truth), AmbientLight(0.0)) if truth.extra.get(PER_IMAGE_TRUTH_KEY)
-               else None)
-    return f"capture: {where}\n" + fit_report(result, truth=rig) + "\n"
+
+def per_image_truth_rig(result, truth):
+    """The true per-image lights (``truth.json`` ``extra.per_image_lights``) in the fit's gauge: every true
+    intensity times one least-squares scale per color channel (only albedo x intensity is identifiable), and
+    a line saying so; ``(None, "")`` when the truth has no per-image lights."""
+    import numpy as np
+
+    from lightfit.capture.diligent import PER_IMAGE_TRUTH_KEY, per_image_truth
+    from lightfit.scene import AmbientLight, DirectionalLight, LightRig
+
+    if not truth.extra.get(PER_IMAGE_TRUTH_KEY):
+        return None, ""
+    lights = per_image_truth(truth)
+    true = np.array([np.asarray(light.intensity, np.float64) for light in lights])
+    fitted = np.array([np.asarray(light.intensity, np.float64) for light in result.rig.lights])
+    if true.shape != fitted.shape:
+        return LightRig(lights, AmbientLight(0.0)), ""
+    scale = np.sum(fitted * true, axis=0) / np.maximum(np.sum(true * true, axis=0), 1e-300)
+    gauged = [DirectionalLight(light.direction, scale * np.asarray(light.intensity, np.float64))
+              for light in lights]
+    note = ("truth: per-image lights; true intensities x (" + ", ".join(f"{x:.4g}" for x in scale)
+            + ") per channel (the gauge: the fit's intensities are albedo x intensity)\n")
+    return LightRig(gauged, AmbientLight(0.0)), note
 
 
 def write_result_folder(folder: Path, capture, result, views, extra: dict, report: str, title: str,
