@@ -143,8 +143,9 @@ def _matching(fitted, truth, center) -> tuple[int, ...]:
     return best
 
 
-def run_case(case: Case, options_overrides: dict | None = None) -> dict:
-    """Render, fit and score one case; returns one CSV row."""
+def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool = False) -> dict:
+    """Render, fit and score one case; returns one CSV row. ``fit_s`` is the first fit (compilation
+    included); with ``steady`` the same fit is run again and timed as ``steady_fit_s`` (compiled)."""
     import equinox as eqx
 
     import lightfit as lf
@@ -171,6 +172,11 @@ def run_case(case: Case, options_overrides: dict | None = None) -> dict:
     result = lf.fit_problem(problem, free, options=options, noise=synth.noise, templates=templates,
                             held=held)
     fit_s = time.perf_counter() - start
+    steady_fit_s = math.nan
+    if steady:
+        again = time.perf_counter()
+        lf.fit_problem(problem, free, options=options, noise=synth.noise, templates=templates, held=held)
+        steady_fit_s = time.perf_counter() - again
     # Both chi-squares with the weights of the noise model at the true image.
     weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(problem, truth_rig,
                                                                                   truth_material)
@@ -208,7 +214,7 @@ def run_case(case: Case, options_overrides: dict | None = None) -> dict:
                 delta_chi2=chi2_fit - chi2_true, threshold=threshold,
                 global_basin=global_basin, wrong_success=bool(result.success and not global_basin),
                 max_angle_deg=max(angle_errors), max_sigma=max(sigma_errors) if sigma_errors else 0.0,
-                starts=result.starts, steps=result.steps, fit_s=fit_s)
+                starts=result.starts, steps=result.steps, fit_s=fit_s, steady_fit_s=steady_fit_s)
 
 
 def _worker(args):
