@@ -1,11 +1,14 @@
-"""Batch fitting: vmapped groups equal single fits, failures stay per member, sharding changes nothing.
+"""Batch fitting: a vmapped group equals single fits, failures stay per member, sharding changes nothing.
 
-Photos: a 48^2 sphere under one directional light + ambient + Phong (n = 32), Gaussian read noise of 1% of
-the peak, float, noise model known.
+Photos: a 40^2 sphere under one directional light + ambient + Phong (n = 32), Gaussian read noise of 1% of
+the peak, float, noise model known; every member in one pixel bucket, so the module compiles one batch
+program and one single-fit program (the subprocess of the sharded test compiles its own). The two-bucket
+batch and the 6-member sharded batch are in tests/slow/test_batch_full.py.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -14,48 +17,35 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
+from batch_scene import MATERIAL, build_problems
 
 import lightfit as lf
-from lightfit.fitting import FitOptions, fit_batch, prepare
+from lightfit.fitting import fit_batch
 from lightfit.problem import pixel_bucket
 
 ROOT = Path(__file__).resolve().parents[1]
-MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
+SIZE = 40
 
 
 @pytest.fixture(scope="module")
 def problems():
-    mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
-    effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
-    rng = np.random.default_rng(0)
-    out, truths = [], []
-    for index in range(6):
-        size = 48 if index % 2 == 0 else 40  # two pixel buckets -> two groups
-        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=size, height=size, fov_y_degrees=45)
-        direction = rng.normal(size=3)
-        direction[2] = abs(direction[2]) + 1.0
-        direction /= np.linalg.norm(direction)
-        rig = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
-        clean = np.asarray(lf.render(lf.Scene(mesh, MATERIAL, rig=rig), cam))
-        sigma = 0.01 * float(clean.max())
-        photo = np.clip(clean + rng.normal(0.0, sigma, clean.shape), 0.0, 1.0).astype(np.float32)
-        noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
-        problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(cam, photo)], effects, lf.Sensor(),
-                                      noise)
-        out.append(problem)
-        truths.append(direction)
-    return out, free, truths
+    return build_problems(count=3, size=SIZE)
 
 
-def test_batch_equals_single_fits(problems):
-    """Each member of a batch (two groups, padded to 1024-pixel buckets) matches its own single fit."""
-    batch, free, truths = problems
+@pytest.fixture(scope="module")
+def single_fits(problems):
+    batch, free, _, _ = problems
+    return [lf.fit_problem(problem, free) for problem in batch]
+
+
+def test_batch_equals_single_fits(problems, single_fits):
+    """Each member of a batch (one group of 3, padded to 4 members and to its pixel bucket) matches its own
+    single fit (a batch of one) and the truth within its standard errors."""
+    batch, free, truths, _ = problems
     results, stats = fit_batch(batch, free)
-    assert stats.groups == 2 and stats.members == len(batch)
+    assert stats.groups == 1 and stats.members == len(batch)
     assert 0.0 <= stats.padding_fraction < 0.5
-    for problem, result, truth in zip(batch, results, truths, strict=True):
-        single = lf.fit_problem(problem, free, options=FitOptions(n_starts=1))
+    for result, single, truth in zip(results, single_fits, truths, strict=True):
         assert result.success and single.success
         np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),
                                    np.asarray(single.rig.lights[0].direction), atol=1e-4)
@@ -68,7 +58,7 @@ def test_batch_equals_single_fits(problems):
 def test_padding_pixels_carry_no_weight(problems):
     """Problems are padded to their pixel bucket with rows that carry no weight, count as no data and have
     zero residuals whatever the parameters."""
-    batch, free, _ = problems
+    batch, free, _, _ = problems
     problem = batch[0]
     used = problem.num_used
     assert problem.num_pixels == pixel_bucket(used) > used
@@ -83,6 +73,8 @@ def test_padding_pixels_carry_no_weight(problems):
 def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
     """In a batch of captures, one whose photo is corrupt (NaN) reports an error in its place; the others
     fit."""
+    import dataclasses
+
     from data_synth.suite import get_spec, write_spec
     from lightfit.capture import read_capture
 
@@ -97,8 +89,6 @@ def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
     view = bad.views[0]
     pixels = view.pixels.copy()
     pixels[20:28, 20:28] = np.nan
-    import dataclasses
-
     captures[1] = dataclasses.replace(bad, views=(dataclasses.replace(view, pixels=pixels),))
     outcomes = lf.fit_captures(captures)
     assert isinstance(outcomes[1], ValueError) and "NaN" in str(outcomes[1])
@@ -107,47 +97,32 @@ def test_one_bad_capture_does_not_fail_the_batch(tmp_path):
 
 SHARDED_SCRIPT = textwrap.dedent("""
     import json, sys
-    import numpy as np, trimesh, jax
-    import lightfit as lf
-    from lightfit.fitting import fit_batch, prepare
+    import jax
+    import numpy as np
+    from batch_scene import build_problems
+    from lightfit.fitting import fit_batch
     assert len(jax.devices()) == 2, jax.devices()
-    material = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
-    mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
-    effects, free, _ = prepare(mesh, material, kinds=("directional",))
-    rng = np.random.default_rng(1)
-    problems = []
-    for _ in range(6):
-        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
-        d = rng.normal(size=3); d[2] = abs(d[2]) + 1.0; d /= np.linalg.norm(d)
-        rig = lf.LightRig([lf.DirectionalLight(d, 0.8)], lf.AmbientLight(0.05))
-        clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=rig), cam))
-        photo = np.clip(clean + rng.normal(0, 0.01, clean.shape), 0, 1).astype(np.float32)
-        noise = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
-        problems.append(lf.build_problem(mesh, material, [lf.Observation(cam, photo)], effects, lf.Sensor(),
-                                         noise)[0])
-    out = {}
-    for label, devices in (("sharded", jax.devices()), ("single", jax.devices()[:1])):
-        results, stats = fit_batch(problems, free, devices=devices)
-        out[label] = {"values": [r.values.tolist() for r in results],
-                      "std": [r.std.tolist() for r in results],
-                      "devices": stats.devices, "status": [r.status for r in results]}
-    json.dump(out, sys.stdout)
+    photos = list(np.load(sys.argv[1])["photos"])
+    problems, free, _, _ = build_problems(photos=photos, count=len(photos), size=int(sys.argv[2]))
+    results, stats = fit_batch(problems, free, devices=jax.devices())
+    json.dump({"values": [r.values.tolist() for r in results], "devices": stats.devices,
+               "status": [r.status for r in results]}, sys.stdout)
 """)
 
 
-def test_sharded_batch_equals_single_device():
-    """With 2 forced host devices the batch (6 members padded to 8) is split over them, 4 each, and gives
-    the same results as one device, to 1% of a standard error (float32 reductions run in another order, so
-    the iterates differ in the last bits and the solver may stop one step apart)."""
+def test_sharded_batch_equals_single_device(problems, single_fits, tmp_path):
+    """With 2 forced host devices (a fresh process) a batch of 2 is split over them, one member each, and
+    gives the results of this process's single fits of the same photos to 1% of a standard error."""
+    _, _, _, photos = problems
+    np.savez(tmp_path / "photos.npz", photos=np.stack(photos[:2]))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
-               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True,
-                               text=True, timeout=600)
+               PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]))
+    command = [sys.executable, "-c", SHARDED_SCRIPT, str(tmp_path / "photos.npz"), str(SIZE)]
+    completed = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-3000:]
-    import json
-
     out = json.loads(completed.stdout)
-    assert out["sharded"]["devices"] == 2 and out["single"]["devices"] == 1
-    assert out["sharded"]["status"] == ["converged"] * 6
-    difference = np.abs(np.asarray(out["sharded"]["values"]) - np.asarray(out["single"]["values"]))
-    assert np.all(difference <= 0.01 * np.asarray(out["single"]["std"]) + 1e-7), difference.max()
+    assert out["devices"] == 2 and out["status"] == ["converged"] * 2
+    single = single_fits[:2]
+    difference = np.abs(np.asarray(out["values"]) - np.asarray([r.values for r in single]))
+    spread = np.asarray([r.std for r in single])
+    assert np.all(difference <= 0.01 * spread + 1e-7), difference.max()

@@ -145,10 +145,10 @@ def test_diffuse_only_scene_holds_shininess(sphere):
     assert "shininess" in lf.fit_report(result)
 
 
-def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
+def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere, xla_optimized):
     """ks = 0, 128^2, sigma = 1% of peak, a start 10 deg off with intensities x1.25 and ambient / 1.25:
     one LM solve ends converged within 0.05 deg of the truth (it stopped at 7 deg with the miscompiled
-    Jacobian)."""
+    Jacobian; compiled with XLA's optimizations on, as for a user)."""
     matte = lf.Material(ka=1.0, kd=0.7, ks=0.0)
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.05))
     observations, noise = photograph(sphere, matte, truth, [camera(128)], 0.01, seed=12)
@@ -165,9 +165,10 @@ def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
     assert angle_deg(rig.lights[0].direction, DIRECTION) < 0.05
 
 
-@pytest.mark.parametrize("solver", ["gn", "dogleg", "bfgs"])
+@pytest.mark.parametrize("solver", ["bfgs"])  # gn and dogleg: tests/slow/test_solvers_all.py
 def test_solvers_reach_the_lm_solution(sphere, solver):
-    """Every solver reaches LM's optimum (64^2, sigma = 1% of peak) from the same start."""
+    """Every solver reaches LM's optimum (64^2, sigma = 1% of peak) from the same start. CI checks BFGS, the
+    solver least like LM (no linear system); Dogleg runs in CI in tests/test_repeatability.py."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
     observations, noise = photograph(sphere, PHONG, truth, [camera(64)], 0.01, seed=5)
     reference = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise)

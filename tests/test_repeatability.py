@@ -9,8 +9,10 @@ intensity free: 5 parameters), Gaussian read noise. Every run starts from the sa
 come from non-deterministic execution (threaded reductions, uninitialized memory), which is what this
 guards against. `FitResult` values, standard errors and covariance are compared with ``np.array_equal``.
 
-The default run checks four combinations, each solver and each linear solver at least once (``CI``; one
-compilation each); tests/slow/test_repeatability_all.py checks the other six (``COMBINATIONS`` minus ``CI``).
+The default run checks two combinations (``CI``; one compilation each): the default solver, and Dogleg with
+QR (another solver and another linear solver: non-determinism would come from the execution, which they
+share, more than from the solver); tests/slow/test_repeatability_all.py checks the other eight
+(``COMBINATIONS`` minus ``CI``).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ VIEW = unit((0.2, 0.3, 1.0))
 NOISE = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
 COMBINATIONS = [(solver, linear) for solver in ("lm", "gn", "dogleg") for linear in ("cholesky", "svd", "qr")]
 COMBINATIONS.append(("bfgs", "cholesky"))  # the linear solver is not used by BFGS: one row
-CI = [("lm", "cholesky"), ("gn", "svd"), ("dogleg", "qr"), ("bfgs", "cholesky")]  # the default solver first
+CI = [("lm", "cholesky"), ("dogleg", "qr")]  # the default solver first
 
 
 @functools.lru_cache(maxsize=1)

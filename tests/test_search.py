@@ -102,7 +102,7 @@ def small_cases():
             and c.scene in ("sphere", "ellipsoid")]
 
 
-@pytest.mark.parametrize("index", [0, 1])  # more of them: tests/slow/test_recovery_more.py
+@pytest.mark.parametrize("index", [0])  # more of them: tests/slow/test_recovery_more.py
 def test_randomized_recovery_subset(index):
     """Cases of the randomized suite: global basin, and never a wrong answer reported as success."""
     row = recovery.run_case(small_cases()[index])

@@ -1,4 +1,4 @@
-"""More scenes of the randomized recovery suite than CI runs (tests/test_search.py runs the first two);
+"""More scenes of the randomized recovery suite than CI runs (tests/test_search.py runs the first one);
 the whole suite is `benchmarks/recovery.py`."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import test_search as search  # a module, so that its tests are not collected tw
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("index", range(2, 12))
+@pytest.mark.parametrize("index", range(1, 12))
 def test_randomized_recovery_more(index):
     cases = search.small_cases()
     if index >= len(cases):

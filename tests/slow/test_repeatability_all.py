@@ -1,5 +1,5 @@
-"""The slow variant of tests/test_repeatability.py: the six solver / linear-solver combinations the default
-run leaves out (it checks each solver and each linear solver once; see tests/slow/conftest.py)."""
+"""The slow variant of tests/test_repeatability.py: the eight solver / linear-solver combinations the default
+run leaves out (it checks two: lm-cholesky and dogleg-qr; see tests/slow/conftest.py)."""
 
 from __future__ import annotations
 
