@@ -59,12 +59,13 @@ from lightfit.problem import (
     residuals,
     residuals_and_jacobian,
     robust_weight,
-    whiten,
+    whitened,
 )
 from lightfit.result import status_index
 from lightfit.scene import LightRig, Material
 from lightfit.sensor import NoiseModel
 from lightfit.shading import shade_light
+from lightfit.solver import NormalLevenbergMarquardt
 
 # The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
 # optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
@@ -220,16 +221,38 @@ def jacobi_scaled(problem: Problem, param: Parameterization, options: FitOptions
     return param.with_column_scale(jnp.maximum(norms, 1e-6 * jnp.max(norms)) + jnp.finfo(norms.dtype).tiny)
 
 
+class StructuredLinearization(eqx.Module):
+    """``(theta, (problem, param)) -> (r, J)``: `lightfit.problem.residuals_and_jacobian` as the default
+    solver's ``linearize`` (static fields only: equal for equal options, so programs are shared)."""
+
+    robust: str | None = eqx.field(static=True)
+    robust_scale: float = eqx.field(static=True)
+
+    def __call__(self, theta, args):
+        problem, param = args
+        return residuals_and_jacobian(theta, problem, param, self.robust, self.robust_scale)
+
+
+def engine_solver(options: FitOptions, dtype):
+    """The optimistix solver of ``options`` (`FitOptions.make_solver`), given the structured Jacobian."""
+    return options.make_solver(dtype, linearize=StructuredLinearization(options.robust, options.robust_scale))
+
+
 def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
-    """One nonlinear solve from ``param``'s anchor: the Jacobi-scaled parameterization, ``theta`` in its
-    coordinates, the cost ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status
-    index and the step count."""
-    param = jacobi_scaled(problem, param, options)
-    solver = options.make_solver(problem.observed.dtype)
+    """One nonlinear solve from ``param``'s anchor: the parameterization (Jacobi-scaled, unless the solver
+    scales the columns itself, as `NormalLevenbergMarquardt` does), ``theta`` in its coordinates, the cost
+    ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status index and the step
+    count."""
+    solver = engine_solver(options, problem.observed.dtype)
+    if not isinstance(solver, NormalLevenbergMarquardt):
+        param = jacobi_scaled(problem, param, options)
     solution = optx.least_squares(solver_residuals(options), solver, param.zeros(), args=(problem, param),
                                   max_steps=options.max_steps, throw=False)
     theta = solution.value
-    r = residuals(theta, (problem, param, options.robust, options.robust_scale))
+    if isinstance(solver, NormalLevenbergMarquardt):  # it holds the residuals at its solution
+        r = solution.state.residual
+    else:
+        r = residuals(theta, (problem, param, options.robust, options.robust_scale))
     cost = 0.5 * jnp.sum(r ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     return param, theta, cost, r, status_index(solution.result), solution.stats["num_steps"]
@@ -275,7 +298,7 @@ def _stepped_history(problem: Problem, param: Parameterization, options: FitOpti
     """Cost after each step of the solver from ``param``'s anchor (already Jacobi-scaled), stepped with the
     solver's own ``init``/``step``/``terminate`` as optimistix iterates: ``(max_steps + 1,)`` costs (NaN after
     the last step) and their count."""
-    solver = options.make_solver(problem.observed.dtype)
+    solver = engine_solver(options, problem.observed.dtype)
     residual_fn = solver_residuals(options)
     args = (problem, param)
 
@@ -380,8 +403,8 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
     images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects, index)
               for index, light in enumerate(rig.lights)]
     model = model_values(problem, rig, material)
-    plain = jnp.sum(whiten(problem, model, None, 0.0) ** 2)
-    chi2_off = jnp.stack([jnp.sum(whiten(problem, model - image, None, 0.0) ** 2) for image in images]) \
+    plain = chi2  # (both branches above: the plain whitened residuals' chi-square)
+    chi2_off = jnp.stack([jnp.sum(whitened(problem, model - image, None, 0.0) ** 2) for image in images]) \
         if images else jnp.zeros(0, chi2.dtype)
     lit = jnp.stack([initial.lit_fraction(problem, light) for light in rig.lights]) if rig.lights \
         else jnp.zeros(0, chi2.dtype)
@@ -565,7 +588,15 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
 @functools.partial(jax.jit, static_argnames=("free", "options"))
 def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
     """The compiled program: fit every member of a stacked batch (leading axis, vmapped) and return the
-    stacked `EngineOutput`."""
+    stacked `EngineOutput`.
+
+    A batch of one is `fit_member` of that member, unbatched (the same function, without ``vmap``): under
+    ``vmap`` every loop and conditional of a member turns into selects that evaluate both sides, and XLA's
+    CPU fusion loses the boundary that keeps the shading from being recomputed inside each loop of the
+    residuals (`lightfit.problem.materialized`)."""
+    if jax.tree_util.tree_leaves(members)[0].shape[0] == 1:
+        member = jax.tree_util.tree_map(lambda x: x[0], members)
+        return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options))
     return jax.vmap(lambda member: fit_member(member, free, options))(members)
 
 

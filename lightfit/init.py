@@ -311,7 +311,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         fixed_rhs = jnp.einsum("bpci,pc->bci", state.images, y)  # (B, 3, K+1)
         costs = []
         for k in range(len(proxies)):
-            indices = jnp.arange(offsets[k], offsets[k + 1])
+            count = int(offsets[k + 1] - offsets[k])
 
             def chunk_costs(chunk, k=k):
                 # (chunk, M, P, 3) images of these candidates under every material
@@ -328,9 +328,13 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
                 x = nonnegative_solve(gram, rhs, signed=signed)
                 return jnp.sum(_quadratic_cost(gram, rhs, target_square, x), axis=-1)  # (chunk, B)
 
-            chunks = indices.reshape(-1, 1) if indices.shape[0] % _SCORE_CHUNK else \
-                indices.reshape(-1, _SCORE_CHUNK)
-            costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, beam))
+            # Whole chunks: the last is padded with copies of the last candidate, whose costs are dropped
+            # (66 candidates were scored one at a time, 66 small serial iterations, when the count was not a
+            # multiple of the chunk).
+            width = min(_SCORE_CHUNK, count)
+            padded = np.minimum(np.arange(-(-count // width) * width), count - 1) + offsets[k]
+            chunks = jnp.asarray(padded.reshape(-1, width), jnp.int32)
+            costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, beam)[:count])
         costs = jnp.concatenate(costs).T  # (B, C)
         allowed = (jnp.take_along_axis(state.remaining, cand_kind[None, :], axis=1) > 0) \
             & jnp.isfinite(state.cost)[:, None]

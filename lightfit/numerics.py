@@ -120,6 +120,13 @@ def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..
     gradients for every finite input; in float32 the absolute error is ~1e-7 for ``std <= upper`` and stays
     below ~1e-5 up to ``std = 1000 upper``.
     """
+    x, _, noisy, _, b, truncated = _clipped_parts(mean, std, upper)
+    return jnp.where(noisy, truncated / ndtr(b), jnp.clip(x, 0.0, upper))
+
+
+def _clipped_parts(mean, std, upper: float):
+    """The shared terms of `clipped_normal_mean`: the full-well mean ``x``, the usable ``std`` ``s``, whether
+    it is noisy, ``P(0 < X < upper)``, ``b = (upper - x) / s`` and ``E[max(X, 0); X < upper]``."""
     x = jnp.minimum(jnp.asarray(mean), upper)
     std = jnp.asarray(std)
     noisy = jnp.isfinite(std) & (std > 0)
@@ -135,7 +142,27 @@ def clipped_normal_mean(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..
     shrink = jnp.expm1(-0.5 * jnp.abs(squares))
     pdf_difference = jnp.where(squares >= 0, -_normal_pdf(a) * shrink, _normal_pdf(b) * shrink)
     truncated = x * inside + s * pdf_difference
-    return jnp.where(noisy, truncated / ndtr(b), jnp.clip(x, 0.0, upper))
+    return x, s, noisy, inside, b, truncated
+
+
+def clipped_normal_mean_and_slope(mean: Float[ArrayLike, "..."], std: Float[ArrayLike, "..."],
+                                  upper: float = 1.0) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """`clipped_normal_mean` (the same expression) and its derivative in ``mean``, in closed form
+    from the same terms instead of differentiating through every ``erf`` (the fit's Jacobian rows).
+
+    With ``m = N / Phi(b)``, ``N = x (Phi(b) - Phi(-a)) + s (pdf(a) - pdf(b))``, ``a = x / s``,
+    ``b = (upper - x) / s``: ``dN/dx = P(0 < X < upper) - (upper / s) pdf(b)`` and
+    ``dPhi(b)/dx = -pdf(b) / s``, so ``dm/dx = (P(0 < X < upper) - pdf(b) (upper - m) / s) / Phi(b)``;
+    zero above ``upper`` (the full well); without noise the slope of ``clip``.
+    """
+    raw = jnp.asarray(mean)
+    x, s, noisy, inside, b, truncated = _clipped_parts(raw, std, upper)
+    denominator = ndtr(b)
+    noisy_value = truncated / denominator
+    value = jnp.where(noisy, noisy_value, jnp.clip(x, 0.0, upper))
+    noisy_slope = (inside - _normal_pdf(b) * (upper - noisy_value) / s) / denominator
+    slope = jnp.where(noisy, noisy_slope, ((x > 0.0) & (x < upper)).astype(noisy_value.dtype))
+    return value, jnp.where(raw < upper, slope, 0.0)
 
 
 # z of the standard normal's 0.999 quantile (the acceptance test's level).

@@ -3,8 +3,11 @@
 Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
 (``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is
 a small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of
-squares. On this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes
-non-finite, results for identical inputs, so the default is deliberate and repeatability is tested.
+squares. The default ``lm`` + ``cholesky`` is `lightfit.solver.NormalLevenbergMarquardt` (an optimistix
+solver that forms the normal equations from the structured Jacobian itself); the other combinations are
+optimistix's solvers with lineax. On this project's 2-core CPU, lineax's default QR path was seen to return
+different, sometimes non-finite, results for identical inputs, so the default is deliberate and repeatability
+is tested.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import optimistix as optx
 
 from lightfit.numerics import chi2_quantile_999
 from lightfit.scene import InvalidSceneError
+from lightfit.solver import NormalLevenbergMarquardt
 
 SolverName = Literal["lm", "gn", "dogleg", "bfgs"]
 SOLVERS = ("lm", "gn", "dogleg", "bfgs")
@@ -36,11 +40,13 @@ class FitOptions:
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
         linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg.
-        rtol, atol: optimistix's Cauchy termination tolerances, applied with an RMS norm to the step in
-            Jacobi-scaled parameters (one unit is about one standard error) and to the change of the whitened
-            residuals; ``None`` picks 1e-5/1e-3 in float32 and 1e-8/1e-6 in float64. Steps of 1e-3 standard
-            errors are statistically nothing, while tighter settings in float32 never trigger (rounding noise
-            in a converged step is ~1e-4) and the solver would run to ``max_steps``.
+        rtol, atol: termination tolerances, applied with an RMS norm to the step in Jacobi-scaled parameters
+            (one unit is about one standard error): the default ``lm`` + ``cholesky`` stops when its next
+            step is below ``atol + rtol |theta|``; optimistix's solvers (Cauchy criterion) when the last
+            step was and the change of the whitened residuals too; ``None`` picks 1e-5/1e-3 in float32 and
+            1e-8/1e-6 in float64. Steps of 1e-3 standard errors are statistically nothing, while tighter
+            settings in float32 never trigger (rounding noise in a converged step is ~1e-4) and the solver
+            would run to ``max_steps``.
         max_steps: solver step cap (per solve).
         n_starts: starts of the nonlinear solve. The search (`lightfit.init.search_starts`) keeps twice as
             many distinct rigs; the best is solved first, and with several lights the first ``n_starts``;
@@ -140,11 +146,16 @@ class FitOptions:
         atol = self.atol if self.atol is not None else (1e-6 if double else 1e-3)
         return rtol, atol
 
-    def make_solver(self, dtype):
+    def make_solver(self, dtype, linearize=None):
+        """The optimistix solver. ``lm`` with ``cholesky`` is `lightfit.solver.NormalLevenbergMarquardt`
+        (``linearize(theta, args) -> (r, J)``: the structured Jacobian; ``None`` differentiates the
+        residual function); the others are optimistix's own with lineax linear solvers."""
         rtol, atol = self.tolerances(dtype)
         norm = optx.rms_norm
         if self.solver == "bfgs":
             return optx.BFGS(rtol=rtol, atol=atol, norm=norm)
+        if self.solver == "lm" and self.linear_solver == "cholesky":
+            return NormalLevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linearize=linearize)
         linear = LINEAR_SOLVERS[self.linear_solver]()
         if self.solver == "lm":
             return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)

@@ -39,7 +39,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from lightfit.effects import Effects
-from lightfit.numerics import clipped_normal_mean, safe_divide
+from lightfit.numerics import clipped_normal_mean, clipped_normal_mean_and_slope, safe_divide
 from lightfit.raster import GBuffer, rasterize, silhouette_band
 from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
 from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
@@ -327,14 +327,40 @@ def noise_std(problem: Problem) -> jnp.ndarray:
     return safe_divide(1.0, problem.weights)
 
 
-def whiten(problem: Problem, predicted: jnp.ndarray, robust: str | None, robust_scale: float) -> jnp.ndarray:
-    """Whitened (and optionally robustified) residuals ``(P, 3)`` of predicted linear values ``(P, 3)``."""
+def materialized(values, exposure):
+    """``values`` (a pytree of arrays), computed once before their consumers.
+
+    XLA's CPU fusion duplicates cheap producers into every consumer loop: the shading (per-pixel dot products
+    read with a stride of 3) was recomputed inside each of the several loops of the clipped-reading mean
+    (whitening 28672 pixels: 15-21 ms CPU, against 4 ms with the image computed once). A conditional is a
+    boundary it does not fuse across, and XLA's CPU pipeline drops optimization barriers. The other branch
+    (NaN) is taken only for a non-finite ``exposure``, where the image is NaN anyway. Under ``vmap`` with a
+    batched ``exposure`` the conditional becomes a select (no boundary; same values).
+    """
+    return jax.lax.cond(jnp.isfinite(exposure), lambda v: v,
+                        lambda v: jax.tree_util.tree_map(lambda x: jnp.full_like(x, jnp.nan), v), values)
+
+
+def whitened(problem: Problem, predicted: jnp.ndarray, robust: str | None, robust_scale: float
+             ) -> jnp.ndarray:
+    """`whiten` as one flat ``(3 P,)`` array (pixel-major, RGB minor).
+
+    Computed flat on purpose: XLA's CPU loops vectorize along an array's last axis, and with the last axis
+    of 3 the erf-heavy clipped-reading mean ran ~5x slower (17 vs 3.4 ms CPU on 28672 pixels).
+    """
+    predicted = materialized(predicted, problem.exposure).reshape(-1)
+    weights = problem.weights.reshape(-1)
     if problem.noise_known:  # the mean of a reading clipped at 0 and kept below the top (module docstring)
-        predicted = clipped_normal_mean(predicted, noise_std(problem))
-    r = problem.weights * (predicted - problem.observed)
+        predicted = clipped_normal_mean(predicted, safe_divide(1.0, weights))
+    r = weights * (predicted - problem.observed.reshape(-1))
     if robust is not None:
         r = r * _robust_factor(r, robust, robust_scale)
     return r
+
+
+def whiten(problem: Problem, predicted: jnp.ndarray, robust: str | None, robust_scale: float) -> jnp.ndarray:
+    """Whitened (and optionally robustified) residuals ``(P, 3)`` of predicted linear values ``(P, 3)``."""
+    return whitened(problem, predicted, robust, robust_scale).reshape(predicted.shape)
 
 
 def residuals(theta: jnp.ndarray, args) -> jnp.ndarray:
@@ -342,7 +368,7 @@ def residuals(theta: jnp.ndarray, args) -> jnp.ndarray:
     robust, robust_scale)``."""
     problem, param, robust, robust_scale = args
     rig, material = param.unpack(theta)
-    return whiten(problem, model_values(problem, rig, material), robust, robust_scale).reshape(-1)
+    return whitened(problem, model_values(problem, rig, material), robust, robust_scale)
 
 
 def _diagonal_derivative(fn, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -436,16 +462,20 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
         jacobian = jacobian + ambient_image[..., None] * jax.jacfwd(intensity_of(None))(theta)
     if effects.environment is not None:
         model, jacobian = _add_environment(theta, param, gbuffer, effects, model, jacobian)
-    model = problem.exposure * model
-    jacobian = problem.exposure * jacobian
+    # Flat rows from here (pixel-major, RGB minor): the per-residual work is erf-heavy, and XLA's CPU loops
+    # vectorize along the last axis (see `whitened`).
+    model, jacobian = materialized((model, jacobian), problem.exposure)
+    model = problem.exposure * model.reshape(-1)
+    jacobian = problem.exposure * jacobian.reshape(-1, free.size)
+    weights = problem.weights.reshape(-1)
     if problem.noise_known:
-        model, slope = _diagonal_derivative(lambda x: clipped_normal_mean(x, noise_std(problem)), model)
-        jacobian = slope[..., None] * jacobian
-    r = problem.weights * (model - problem.observed)
-    jacobian = problem.weights[..., None] * jacobian
+        model, slope = clipped_normal_mean_and_slope(model, safe_divide(1.0, weights))
+        jacobian = slope[:, None] * jacobian
+    r = weights * (model - problem.observed.reshape(-1))
+    jacobian = weights[:, None] * jacobian
     if robust is not None:
         r, slope = _diagonal_derivative(lambda x: x * _robust_factor(x, robust, robust_scale), r)
-        jacobian = slope[..., None] * jacobian
+        jacobian = slope[:, None] * jacobian
     # Materialize both: XLA otherwise fuses this (erf-heavy) producer into each consumer (column norms,
     # J^T J, the covariance's QR) and recomputes it per use; seen 20x slower on the CPU.
-    return jax.lax.optimization_barrier((r.reshape(-1), jacobian.reshape(-1, free.size)))
+    return jax.lax.optimization_barrier((r, jacobian))

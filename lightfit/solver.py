@@ -1,0 +1,165 @@
+"""`NormalLevenbergMarquardt`: the engine's default solver, Levenberg–Marquardt on the small normal equations.
+
+An optimistix solver (an `optimistix.AbstractLeastSquaresSolver`, run by `optimistix.least_squares`) written
+for this problem's shape: millions of residuals, a handful of parameters. Each iteration
+
+1. evaluates the residuals ``r`` and the Jacobian ``J`` at the proposed point in one pass (the structured
+   `lightfit.problem.residuals_and_jacobian`, handed in as ``linearize``; without one, ``jax.jacfwd`` of the
+   residual function), and from them the ``p x p`` normal equations ``H = D^-1 J^T J D^-1`` and
+   ``g = D^-1 J^T r``, with ``D`` the Jacobian's column norms at the start (Jacobi scaling: one unit of a
+   scaled step is about one standard error when the residuals are whitened);
+2. accepts the point when the cost fell by more than ``1e-4`` of the quadratic model's prediction, and
+   adapts the damping ``lambda`` as Nielsen does (divide by up to 3 after a good step, double -- then 4x,
+   8x, ... -- after a rejected one). The fall is ``0.5 sum (r - r') (r + r')``, not a difference of two
+   large sums; for steps below `SMALL_STEP` it is the trapezoid rule ``-(g + g') . delta / 2`` on the
+   gradients at both ends (exact for a quadratic cost): in float32 the rounding of the residuals of a large
+   image makes any cost change below ~1e-3 (chi-square units) noise, which would take or reject the last
+   steps of a solve by chance;
+3. solves ``(H + lambda I) delta = -g`` by Cholesky for the next step (``p x p``: microseconds).
+
+It stops, successfully, when the next step is below ``atol + rtol * |y|`` in the RMS norm of scaled
+parameters: the point is then within that many standard errors of the optimum (the test is on quantities of
+size ``p``, whose rounding in float32 is far below the tolerance -- a test on the change of the residuals, as
+optimistix's Cauchy criterion makes, sits at float32's resolution of the cost and let the step count wander
+between 5 and 18 for draws of one easy capture). A point of non-finite residuals or Jacobian is never
+accepted; a non-finite start stops at once with ``RESULTS.nonfinite``.
+
+Compared with `optimistix.LevenbergMarquardt` (lineax operators around a ``jax.linearize`` of the residuals),
+there is no operator materialization, no ``J v`` products for the trust region's prediction and no second
+evaluation per step; a start that is already optimal (the re-weighting solve from a solution) costs one
+evaluation and no step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Bool, Float
+
+# Damping at the start, relative to the scaled Hessian's unit diagonal: Gauss–Newton-like first steps.
+INITIAL_DAMPING = 1e-4
+# Damping bounds: the floor keeps the Cholesky factorization of a nearly singular H (a parameter the data do
+# not see) well defined in float32; the ceiling only prevents overflow (its steps are ~0 anyway).
+MIN_DAMPING = 1e-7
+MAX_DAMPING = 1e20
+# A step is taken when the cost fell by at least this fraction of the quadratic model's prediction.
+ACCEPT_RATIO = 1e-4
+# Steps up to this size (RMS of scaled parameters: ~0.1 standard errors) are judged by the trapezoid rule.
+SMALL_STEP = 0.1
+
+
+class _State(eqx.Module):
+    residual: Float[Array, " N"]  # at the current (last accepted) point
+    hessian: Float[Array, "p p"]  # D^-1 J^T J D^-1 there
+    gradient: Float[Array, " p"]  # D^-1 J^T r there
+    column_scale: Float[Array, " p"]  # D
+    damping: Float[Array, ""]
+    growth: Float[Array, ""]  # the damping's factor after the next rejection (Nielsen's nu)
+    step: Float[Array, " p"]  # the next step from the current point, scaled
+    terminate: Bool[Array, ""]
+    result: optx.RESULTS
+
+
+def _column_norms(gram: Float[Array, "p p"]) -> Float[Array, " p"]:
+    """Column norms of ``J`` from ``J^T J``'s diagonal, floored at 1e-6 of the largest (columns the data do
+    not see) and non-finite ones set to 1."""
+    norms = jnp.sqrt(jnp.maximum(jnp.diagonal(gram), 0.0))
+    norms = jnp.where(jnp.isfinite(norms), norms, 1.0)
+    return jnp.maximum(norms, 1e-6 * jnp.max(norms)) + jnp.finfo(norms.dtype).tiny
+
+
+def damped_step(hessian: Float[Array, "p p"], gradient: Float[Array, " p"], damping) -> Float[Array, " p"]:
+    """``-(H + lambda I)^-1 g`` by Cholesky; if the factorization fails in floating point (a nearly singular
+    ``H``), again with the damping raised to 1e-3 of the mean diagonal."""
+    eye = jnp.eye(hessian.shape[0], dtype=hessian.dtype)
+
+    def solve(lam):
+        factor = jax.scipy.linalg.cho_factor(hessian + lam * eye, lower=True)
+        return -jax.scipy.linalg.cho_solve(factor, gradient)
+
+    step = solve(damping)
+    fallback = solve(jnp.maximum(damping, 1e-3 * jnp.mean(jnp.abs(jnp.diagonal(hessian))) + MIN_DAMPING))
+    return jnp.where(jnp.all(jnp.isfinite(step)), step, fallback)
+
+
+class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+    """Levenberg–Marquardt on the normal equations (module docstring).
+
+    ``y`` and the residuals must be flat arrays. Attributes: ``rtol``, ``atol`` (the step test, RMS norm of
+    scaled parameters); ``linearize(y, args) -> (r (N,), J (N, p))``, or ``None`` for ``jax.jacfwd`` of the
+    residual function (then the residual function is evaluated once more per step).
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.rms_norm
+    linearize: Callable | None = None
+
+    def _evaluate(self, fn, y, args):
+        if self.linearize is not None:
+            r, jacobian = self.linearize(y, args)
+        else:
+            r = fn(y, args)[0]
+            jacobian = jax.jacfwd(lambda t: fn(t, args)[0])(y)
+        finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jacobian))
+        return r, jacobian.T @ jacobian, jacobian.T @ r, finite
+
+    def _small(self, step, y, column_scale) -> Bool[Array, ""]:
+        return self.norm(step) <= self.atol + self.rtol * self.norm(column_scale * y)
+
+    def init(self, fn, y, args, options: dict[str, Any], f_struct, aux_struct, tags) -> _State:
+        if jnp.ndim(y) != 1 or len(f_struct.shape) != 1:
+            raise ValueError("NormalLevenbergMarquardt: y and the residuals must be flat (1-D) arrays")
+        if aux_struct is not None and self.linearize is not None:
+            raise ValueError("NormalLevenbergMarquardt: a residual function with auxiliary output needs "
+                             "linearize=None")
+        r, gram, rhs, finite = self._evaluate(fn, y, args)
+        scale = _column_norms(jnp.where(finite, gram, 0.0))
+        hessian = jnp.where(finite, gram / jnp.outer(scale, scale), 0.0)
+        gradient = jnp.where(finite, rhs / scale, 0.0)
+        damping = jnp.asarray(INITIAL_DAMPING, hessian.dtype)
+        step = damped_step(hessian, gradient, damping)
+        return _State(residual=r, hessian=hessian, gradient=gradient, column_scale=scale, damping=damping,
+                      growth=jnp.asarray(2.0, hessian.dtype), step=step,
+                      terminate=~finite | self._small(step, y, scale),
+                      result=optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.nonfinite))
+
+    def step(self, fn, y, args, options: dict[str, Any], state: _State, tags):
+        scale = state.column_scale
+        trial = y + state.step / scale
+        r, gram, rhs, finite = self._evaluate(fn, trial, args)
+        hessian = gram / jnp.outer(scale, scale)
+        gradient = rhs / scale
+        delta = state.step
+        predicted = -(jnp.dot(state.gradient, delta) + 0.5 * jnp.dot(delta, state.hessian @ delta))
+        # The cost's actual change, from the residuals; for a small step from the gradients at both ends
+        # (the trapezoid rule, exact for a quadratic cost), as rounding in a cost of 1e5 residuals hides a
+        # change below ~1e-3: the last steps of a solve would be taken or rejected by chance.
+        actual = 0.5 * jnp.sum((state.residual - r) * (state.residual + r))
+        trapezoid = -0.5 * jnp.dot(state.gradient + gradient, delta)
+        actual = jnp.where(self.norm(delta) <= SMALL_STEP, trapezoid, actual)
+        ratio = actual / jnp.where(predicted > 0, predicted, jnp.inf)
+        accept = finite & jnp.isfinite(actual) & (ratio > ACCEPT_RATIO)
+        damping = jnp.where(accept, state.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),
+                            state.damping * state.growth)
+        damping = jnp.clip(damping, MIN_DAMPING, MAX_DAMPING)
+        growth = jnp.where(accept, 2.0, 2.0 * state.growth)
+        y = jnp.where(accept, trial, y)
+        residual = jnp.where(accept, r, state.residual)
+        hessian = jnp.where(accept, hessian, state.hessian)
+        gradient = jnp.where(accept, gradient, state.gradient)
+        step = damped_step(hessian, gradient, damping)
+        state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,
+                       damping=damping, growth=jnp.minimum(growth, 1e10), step=step,
+                       terminate=self._small(step, y, scale), result=state.result)
+        return y, state, None
+
+    def terminate(self, fn, y, args, options, state: _State, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state: _State, tags, result):
+        return y, aux, {}

@@ -1,0 +1,108 @@
+"""`lightfit.solver.NormalLevenbergMarquardt` (the engine's default solver) on small problems: cheap checks
+that it is a well-behaved optimistix solver (the engine tests cover it on real fits)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from scipy.optimize import least_squares
+
+from lightfit.options import FitOptions
+from lightfit.solver import NormalLevenbergMarquardt
+
+# A small nonlinear least-squares problem: two exponentials with offsets, parameters of very different scales.
+_T = np.linspace(0.0, 4.0, 200)
+_TRUE = np.array([2.0, -1.3, 0.5, -0.2, 30.0])
+
+
+def _model(theta, t):
+    return theta[0] * jnp.exp(theta[1] * t) + theta[2] * jnp.exp(theta[3] * t) + 0.01 * theta[4]
+
+
+def _data(seed=0):
+    rng = np.random.default_rng(seed)
+    return (np.asarray(_model(jnp.asarray(_TRUE), _T)) + rng.normal(0.0, 0.01, _T.shape)) / 0.01
+
+
+def _residuals(theta, y):
+    return _model(theta, jnp.asarray(_T, theta.dtype)) / 0.01 - y
+
+
+def _solve(solver, y0, data, max_steps=100):
+    def run(y0, data):
+        solution = optx.least_squares(_residuals, solver, y0, args=data, max_steps=max_steps, throw=False)
+        return solution.value, solution.result, solution.stats["num_steps"]
+
+    return jax.jit(run)(y0, data)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    with jax.enable_x64(True):
+        data = _data()
+        start = np.array([1.5, -1.0, 0.8, -0.1, 25.0])
+        fit = least_squares(lambda th: np.asarray(_residuals(jnp.asarray(th), jnp.asarray(data))), start,
+                            method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return data, start, fit.x
+
+
+@pytest.mark.parametrize("structured", [False, True])
+def test_reaches_scipy_optimum(x64, reference, structured):
+    """From a start away from the optimum it converges (successful) to SciPy's LM optimum, with the
+    Jacobian by ``jax.jacfwd`` or handed in as ``linearize``."""
+    data, start, expected = reference
+    linearize = (lambda th, d: (_residuals(th, d), jax.jacfwd(_residuals)(th, d))) if structured else None
+    solver = FitOptions().make_solver(jnp.float64, linearize=linearize)
+    assert isinstance(solver, NormalLevenbergMarquardt)
+    value, result, steps = _solve(solver, jnp.asarray(start), jnp.asarray(data))
+    assert result == optx.RESULTS.successful
+    assert int(steps) < 50  # optimistix's own LM takes 30 on this ill-conditioned valley
+    # within 1e-3 standard errors (the step tolerance) of the optimum
+    jac = np.asarray(jax.jacfwd(_residuals)(jnp.asarray(expected), jnp.asarray(data)))
+    std = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+    assert np.all(np.abs(np.asarray(value) - expected) <= 2e-3 * std)
+
+
+def test_optimal_start_takes_no_step(x64, reference):
+    """A start at the optimum stops at once (one evaluation, no step), as the re-weighting solve from a
+    solution does."""
+    data, start, _ = reference
+    solver = FitOptions().make_solver(jnp.float64)
+    solution, _, _ = _solve(solver, jnp.asarray(start), jnp.asarray(data))
+    value, result, steps = _solve(solver, solution, jnp.asarray(data))
+    assert result == optx.RESULTS.successful and int(steps) == 0
+    np.testing.assert_array_equal(np.asarray(value), np.asarray(solution))
+
+
+def test_non_finite_start_and_max_steps(x64, reference):
+    """A start where the residuals are not finite stops with ``nonfinite``; a step cap that is too small
+    reports ``nonlinear_max_steps_reached`` (never success)."""
+    data, start, _ = reference
+    solver = FitOptions().make_solver(jnp.float64)
+    bad = jnp.asarray(start).at[1].set(1000.0)  # exp(4000) overflows: finite start, infinite residuals
+    assert _solve(solver, bad, jnp.asarray(data))[1] == optx.RESULTS.nonfinite
+    assert _solve(solver, jnp.asarray(start), jnp.asarray(data), max_steps=1)[1] \
+        == optx.RESULTS.nonlinear_max_steps_reached
+
+
+def test_clipped_mean_slope_matches_autodiff(x64):
+    """`clipped_normal_mean_and_slope`: the values of `clipped_normal_mean`, and a slope equal to its
+    forward-mode derivative (float64, means from below 0 to above the top, std from 0 to 10x the top)."""
+    from lightfit.numerics import clipped_normal_mean, clipped_normal_mean_and_slope
+
+    stds = np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 41)])
+    mean, std = np.meshgrid(np.linspace(-0.3, 1.3, 161), stds)
+    mean, std = jnp.asarray(mean.ravel()), jnp.asarray(std.ravel())
+    value, slope = jax.jit(clipped_normal_mean_and_slope)(mean, std)
+    expected, expected_slope = jax.jit(lambda m, s: jax.jvp(lambda x: clipped_normal_mean(x, s), (m,),
+                                                            (jnp.ones_like(m),)))(mean, std)
+    np.testing.assert_allclose(np.asarray(value), np.asarray(expected), rtol=1e-14, atol=1e-14)
+    # (at the kinks, mean exactly 0 without noise or exactly at the top, autodiff splits the tie)
+    smooth = (np.asarray(mean) != 1.0) & ~((np.asarray(mean) == 0.0) & (np.asarray(std) == 0.0))
+    np.testing.assert_allclose(np.asarray(slope)[smooth], np.asarray(expected_slope)[smooth], rtol=1e-9,
+                               atol=1e-12)
+    inside = (np.asarray(std) > 0) & (np.asarray(mean) >= 0) & (np.asarray(mean) < 1.0)
+    assert np.all(np.asarray(slope) >= 0) and np.all(np.asarray(slope)[inside] > 0)
