@@ -258,7 +258,8 @@ def scipy_peer(args, scene: Scene, run: dict, log) -> dict:
     from benchmarks.peers import NumpyModel, Recorder
 
     problem, result = run["problem"], run["result"]
-    ((start_rig, start_material),) = C.fit_starts(problem, scene.free, lf.FitOptions(n_starts=1), noise=NOISE)
+    # the best start (first): the engine keeps a reserve beside its n_starts
+    start_rig, start_material = C.fit_starts(problem, scene.free, lf.FitOptions(n_starts=1), noise=NOISE)[0]
     param = lf.Parameterization.anchored(start_rig, start_material, scene.free, problem.length_scale)
     start_rig, start_material = param.unpack(param.zeros())  # floored / normalized: what the solver sees
     model = NumpyModel(problem, scene.free, start_rig, start_material)
@@ -557,8 +558,17 @@ def write(args, rows: list, info: dict) -> tuple[Path, Path]:
     from benchmarks import common as C
 
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.before is not None:  # an earlier run beside this one: label this run's rows with its commit
+        for row in rows:
+            row.setdefault("run", info["lightfit_commit"])
     csv_path = C.write_csv(args.out / f"engine_{args.label}.csv", rows, info)
     sections = []
+    if args.before is not None:
+        def with_run(columns):
+            return [("run", "lightfit")] + columns
+    else:
+        def with_run(columns):
+            return columns
     for part, columns, heading in (
         ("whole", WHOLE_COLUMNS, "Whole fit per size (+ SciPy lm on the same pixels)"),
         ("fresh", FRESH_COLUMNS, "Fresh process, first fit"),
@@ -567,7 +577,7 @@ def write(args, rows: list, info: dict) -> tuple[Path, Path]:
     ):
         mine = [row for row in rows if row["part"] == part]
         if mine:
-            sections.append((heading, C.markdown_table(mine, columns)))
+            sections.append((heading, C.markdown_table(mine, with_run(columns))))
     setup = __doc__.split("\n\n", 2)[2].split("Outputs:")[0]
     md_path = C.write_markdown(
         args.out / f"engine_{args.label}.md",
@@ -648,6 +658,13 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     parser.add_argument(
+        "--before",
+        type=Path,
+        default=None,
+        help="CSV of an earlier run (another commit, same machine) whose rows of the parts run now are "
+        "shown beside this run's, each row labelled with its commit",
+    )
+    parser.add_argument(
         "--quick", action="store_true", help="smoke run: 64², 2 repeats, B = 1,4, no fresh part"
     )
     args = parser.parse_args(argv)
@@ -682,6 +699,19 @@ def main(argv=None) -> int:
             f"rows of parts {sorted({r['part'] for r in rows})} kept from an earlier run "
             f"({earlier.get('date', '?')}, commit {earlier.get('lightfit_commit', '?')}, "
             f"load {earlier.get('load_avg_1_5_15', '?').split(' at')[0]} at its start)"
+        )
+    if args.before is not None:
+        from benchmarks import common as C
+
+        earlier = C.read_machine(args.before)
+        commit = earlier.get("lightfit_commit", "?")
+        for row in C.read_csv(args.before):
+            if row.get("part") in args.only or (row.get("part") == "whole" and args.only & {"scipy"}):
+                rows.append(dict(row, run=f"{commit} (before)"))
+        info["before"] = (
+            f"rows labelled '(before)' are from an earlier run of this benchmark at commit {commit} "
+            f"({earlier.get('date', '?')}, load {earlier.get('load_avg_1_5_15', '?').split(' at')[0]} at its "
+            "start), the same machine"
         )
     steps = [("whole", part_whole), ("fresh", part_fresh), ("batch", part_batch), ("suite", part_suite)]
     for name, fn in steps:
