@@ -3,11 +3,12 @@
 Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
 (``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is
 a small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of
-squares. The default ``lm`` + ``cholesky`` is `lightfit.solver.NormalLevenbergMarquardt` (an optimistix
-solver that forms the normal equations from the structured Jacobian itself); the other combinations are
-optimistix's solvers with lineax. On this project's 2-core CPU, lineax's default QR path was seen to return
-different, sometimes non-finite, results for identical inputs, so the default is deliberate and repeatability
-is tested.
+squares. ``lm`` + ``"structured"`` is `lightfit.solver.NormalLevenbergMarquardt` (an optimistix solver that
+forms the normal equations from the structured Jacobian itself: ~3 steps instead of 5-19 and one evaluation
+per step; not the default yet: on the dim 8-bit hard case ``dark_peak_1pct`` it ran to ``max_steps`` where
+optimistix's LM converges in ~96 steps); the other combinations are optimistix's solvers with lineax. On
+this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes non-finite,
+results for identical inputs, so the default is deliberate and repeatability is tested.
 """
 
 from __future__ import annotations
@@ -39,10 +40,11 @@ class FitOptions:
 
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
-        linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg.
+        linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg;
+            ``"structured"`` (lm only): `lightfit.solver.NormalLevenbergMarquardt`.
         rtol, atol: termination tolerances, applied with an RMS norm to the step in Jacobi-scaled parameters
-            (one unit is about one standard error): the default ``lm`` + ``cholesky`` stops when its next
-            step is below ``atol + rtol |theta|``; optimistix's solvers (Cauchy criterion) when the last
+            (one unit is about one standard error): ``lm`` + ``structured`` stops when its next step is
+            below ``atol + rtol |theta|``; optimistix's solvers (Cauchy criterion) when the last
             step was and the change of the whitened residuals too; ``None`` picks 1e-5/1e-3 in float32 and
             1e-8/1e-6 in float64. Steps of 1e-3 standard errors are statistically nothing, while tighter
             settings in float32 never trigger (rounding noise in a converged step is ~1e-4) and the solver
@@ -109,7 +111,9 @@ class FitOptions:
     def __post_init__(self):
         if self.solver not in SOLVERS:
             raise InvalidSceneError(f"fit: solver must be one of {SOLVERS}, got {self.solver!r}")
-        if self.linear_solver not in LINEAR_SOLVERS:
+        if self.linear_solver == "structured" and self.solver != "lm":
+            raise InvalidSceneError("fit: linear_solver 'structured' is for solver 'lm' only")
+        if self.linear_solver not in LINEAR_SOLVERS and self.linear_solver != "structured":
             raise InvalidSceneError(f"fit: linear_solver must be one of {tuple(LINEAR_SOLVERS)}, "
                                     f"got {self.linear_solver!r}")
         if self.robust is not None and self.robust not in ROBUST_LOSSES:
@@ -147,14 +151,14 @@ class FitOptions:
         return rtol, atol
 
     def make_solver(self, dtype, linearize=None):
-        """The optimistix solver. ``lm`` with ``cholesky`` is `lightfit.solver.NormalLevenbergMarquardt`
+        """The optimistix solver. ``lm`` with ``structured`` is `lightfit.solver.NormalLevenbergMarquardt`
         (``linearize(theta, args) -> (r, J)``: the structured Jacobian; ``None`` differentiates the
         residual function); the others are optimistix's own with lineax linear solvers."""
         rtol, atol = self.tolerances(dtype)
         norm = optx.rms_norm
         if self.solver == "bfgs":
             return optx.BFGS(rtol=rtol, atol=atol, norm=norm)
-        if self.solver == "lm" and self.linear_solver == "cholesky":
+        if self.linear_solver == "structured":
             return NormalLevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linearize=linearize)
         linear = LINEAR_SOLVERS[self.linear_solver]()
         if self.solver == "lm":

@@ -1,4 +1,5 @@
-"""`NormalLevenbergMarquardt`: the engine's default solver, Levenberg–Marquardt on the small normal equations.
+"""`NormalLevenbergMarquardt`: Levenberg–Marquardt on the small normal equations (``FitOptions(linear_solver=
+"structured")``; not the default yet, see `lightfit.options`).
 
 An optimistix solver (an `optimistix.AbstractLeastSquaresSolver`, run by `optimistix.least_squares`) written
 for this problem's shape: millions of residuals, a handful of parameters. Each iteration

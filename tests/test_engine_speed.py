@@ -55,7 +55,7 @@ def test_reaches_scipy_optimum(x64, reference, structured):
     Jacobian by ``jax.jacfwd`` or handed in as ``linearize``."""
     data, start, expected = reference
     linearize = (lambda th, d: (_residuals(th, d), jax.jacfwd(_residuals)(th, d))) if structured else None
-    solver = FitOptions().make_solver(jnp.float64, linearize=linearize)
+    solver = FitOptions(linear_solver="structured").make_solver(jnp.float64, linearize=linearize)
     assert isinstance(solver, NormalLevenbergMarquardt)
     value, result, steps = _solve(solver, jnp.asarray(start), jnp.asarray(data))
     assert result == optx.RESULTS.successful
@@ -70,7 +70,7 @@ def test_optimal_start_takes_no_step(x64, reference):
     """A start at the optimum stops at once (one evaluation, no step), as the re-weighting solve from a
     solution does."""
     data, start, _ = reference
-    solver = FitOptions().make_solver(jnp.float64)
+    solver = FitOptions(linear_solver="structured").make_solver(jnp.float64)
     solution, _, _ = _solve(solver, jnp.asarray(start), jnp.asarray(data))
     value, result, steps = _solve(solver, solution, jnp.asarray(data))
     assert result == optx.RESULTS.successful and int(steps) == 0
@@ -81,7 +81,7 @@ def test_non_finite_start_and_max_steps(x64, reference):
     """A start where the residuals are not finite stops with ``nonfinite``; a step cap that is too small
     reports ``nonlinear_max_steps_reached`` (never success)."""
     data, start, _ = reference
-    solver = FitOptions().make_solver(jnp.float64)
+    solver = FitOptions(linear_solver="structured").make_solver(jnp.float64)
     bad = jnp.asarray(start).at[1].set(1000.0)  # exp(4000) overflows: finite start, infinite residuals
     assert _solve(solver, bad, jnp.asarray(data))[1] == optx.RESULTS.nonfinite
     assert _solve(solver, jnp.asarray(start), jnp.asarray(data), max_steps=1)[1] \
