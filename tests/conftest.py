@@ -87,34 +87,6 @@ else:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-# XLA's optimization passes: mostly off for the tests (``jax_disable_most_optimizations``: LLVM at -O0,
-# no expensive passes). Most of the suite's time is compiling programs that then run for milliseconds;
-# unoptimized code computes the same values up to rounding (the optimizations change speed, not the
-# arithmetic that JAX asks for) and compiles in about two thirds of the time (this project's 2-core
-# CPU: 125 vs 166 CPU s for three fits of tests/test_fit.py). The environment variable carries the
-# setting to the tests' subprocesses. Tests about XLA's optimized code itself (the CPU backend's
-# miscompile of a reduction inside ``jit(jacfwd)``) take the ``xla_optimized`` fixture;
-# ``LIGHTFIT_TEST_XLA_OPTIMIZE=1`` optimizes everything.
-OPTIMIZE_ENV = "LIGHTFIT_TEST_XLA_OPTIMIZE"
-if os.environ.get(OPTIMIZE_ENV, "0").strip() != "1":
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
-    jax.config.update("jax_disable_most_optimizations", True)
-
-
-@pytest.fixture
-def xla_optimized():
-    """Compile with XLA's optimizations on for this test (programs compiled before are dropped first, and
-    the test's own afterwards, so that neither setting's programs serve the other)."""
-    previous = jax.config.values["jax_disable_most_optimizations"]
-    jax.clear_caches()
-    jax.config.update("jax_disable_most_optimizations", False)
-    try:
-        yield
-    finally:
-        jax.clear_caches()
-        jax.config.update("jax_disable_most_optimizations", previous)
-
-
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop every compiled program after each test module. Each module compiles its own fit structures; kept

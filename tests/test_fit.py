@@ -145,10 +145,10 @@ def test_diffuse_only_scene_holds_shininess(sphere):
     assert "shininess" in lf.fit_report(result)
 
 
-def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere, xla_optimized):
+def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
     """ks = 0, 128^2, sigma = 1% of peak, a start 10 deg off with intensities x1.25 and ambient / 1.25:
     one LM solve ends converged within 0.05 deg of the truth (it stopped at 7 deg with the miscompiled
-    Jacobian; compiled with XLA's optimizations on, as for a user)."""
+    Jacobian)."""
     matte = lf.Material(ka=1.0, kd=0.7, ks=0.0)
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.05))
     observations, noise = photograph(sphere, matte, truth, [camera(128)], 0.01, seed=12)

@@ -150,11 +150,10 @@ def test_safe_pow_gradients_finite_in_float64_at_extremes(x64):
 
 
 @pytest.mark.parametrize("pixels", [2048, 6957])
-def test_dot_jacobian_is_right_under_jit(pixels, xla_optimized):
+def test_dot_jacobian_is_right_under_jit(pixels):
     """``N.L`` times a per-pixel albedo, differentiated with ``jit(jacfwd)`` in the light's tangent tilts and
     log intensities, equals the eager Jacobian. XLA's CPU backend (jax 0.10.2) miscompiled the
-    ``jnp.sum(a * b, -1)`` form of this at these sizes: whole columns came out wrong (with XLA's
-    optimizations on, as a user's programs are compiled: the ``xla_optimized`` fixture)."""
+    ``jnp.sum(a * b, -1)`` form of this at these sizes: whole columns came out wrong."""
     rng = np.random.default_rng(0)
     normals = rng.normal(size=(pixels, 3)).astype(np.float32)
     normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))
