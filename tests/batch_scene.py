@@ -5,6 +5,7 @@ parent's problems: a sphere (icosphere, 3 subdivisions) under one directional li
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
 import lightfit as lf
@@ -13,16 +14,17 @@ from lightfit.fitting import prepare
 MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
 
 
-def build_problems(photos=None, count: int = 3, size: int = 40, seed: int = 0):
-    """``count`` problems of ``size``^2 px with random light directions toward the camera (seeded), or of the
-    given ``photos`` (same scene and noise model). Returns (problems, free parameters, true directions,
-    photos)."""
+def build_problems(photos=None, count: int = 3, size: int = 40, seed: int = 0, sizes=None):
+    """``count`` problems of ``size``^2 px (or ``sizes[k]``^2 for member ``k``) with random light directions
+    toward the camera (seeded), or of the given ``photos`` (same scene and noise model). Returns (problems,
+    free parameters, true directions, photos)."""
     mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
     effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
-    cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=size, height=size, fov_y_degrees=45)
+    sizes = [size] * count if sizes is None else list(sizes)
     rng = np.random.default_rng(seed)
     problems, truths, made = [], [], []
     for index in range(count):
+        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=sizes[index], height=sizes[index], fov_y_degrees=45)
         direction = rng.normal(size=3)
         direction[2] = abs(direction[2]) + 1.0
         direction /= np.linalg.norm(direction)
@@ -39,3 +41,14 @@ def build_problems(photos=None, count: int = 3, size: int = 40, seed: int = 0):
         truths.append(direction)
         made.append(photo)
     return problems, free, truths, made
+
+
+def assert_member_matches_single(result, single, truth) -> None:
+    """A batch member's fit equals its single fit and is within 4 standard errors of the true direction."""
+    assert result.success and single.success
+    np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),
+                               np.asarray(single.rig.lights[0].direction), atol=1e-4)
+    np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
+    assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
+    error = lf.angle_between_deg(result.rig.lights[0].direction, truth)
+    assert error < 4 * result.direction_std_deg[0]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from batch_scene import MATERIAL, build_problems
+from batch_scene import MATERIAL, assert_member_matches_single, build_problems
 
 import lightfit as lf
 from lightfit.fitting import fit_batch
@@ -46,13 +46,7 @@ def test_batch_equals_single_fits(problems, single_fits):
     assert stats.groups == 1 and stats.members == len(batch)
     assert 0.0 <= stats.padding_fraction < 0.5
     for result, single, truth in zip(results, single_fits, truths, strict=True):
-        assert result.success and single.success
-        np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),
-                                   np.asarray(single.rig.lights[0].direction), atol=1e-4)
-        np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
-        assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
-        error = lf.angle_between_deg(result.rig.lights[0].direction, truth)
-        assert error < 4 * result.direction_std_deg[0]
+        assert_member_matches_single(result, single, truth)
 
 
 def test_padding_pixels_carry_no_weight(problems):

@@ -16,37 +16,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
+from batch_scene import assert_member_matches_single, build_problems
 
 import lightfit as lf
-from lightfit.fitting import FitOptions, fit_batch, prepare
+from lightfit.fitting import FitOptions, fit_batch
 
 ROOT = Path(__file__).resolve().parents[2]
-MATERIAL = lf.Material(ka=1.0, kd=0.7, ks=0.3, shininess=32.0)
 
 
 @pytest.fixture(scope="module")
 def problems():
-    mesh = lf.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=1.0))
-    effects, free, _ = prepare(mesh, MATERIAL, kinds=("directional",))
-    rng = np.random.default_rng(0)
-    out, truths = [], []
-    for index in range(6):
-        size = 48 if index % 2 == 0 else 40  # two pixel buckets -> two groups
-        cam = lf.Camera.look_at((0.0, 0.0, 3.0), width=size, height=size, fov_y_degrees=45)
-        direction = rng.normal(size=3)
-        direction[2] = abs(direction[2]) + 1.0
-        direction /= np.linalg.norm(direction)
-        rig = lf.LightRig([lf.DirectionalLight(direction, 0.8)], lf.AmbientLight(0.05))
-        clean = np.asarray(lf.render(lf.Scene(mesh, MATERIAL, rig=rig), cam))
-        sigma = 0.01 * float(clean.max())
-        photo = np.clip(clean + rng.normal(0.0, sigma, clean.shape), 0.0, 1.0).astype(np.float32)
-        noise = lf.NoiseModel(gain=0.0, read_sigma=sigma, bit_depth=32, srgb=False)
-        problem, _ = lf.build_problem(mesh, MATERIAL, [lf.Observation(cam, photo)], effects, lf.Sensor(),
-                                      noise)
-        out.append(problem)
-        truths.append(direction)
-    return out, free, truths
+    # Alternating 48^2 and 40^2: two pixel buckets -> two groups.
+    batch, free, truths, _ = build_problems(count=6, sizes=[48, 40] * 3)
+    return batch, free, truths
 
 
 def test_batch_equals_single_fits(problems):
@@ -57,13 +39,7 @@ def test_batch_equals_single_fits(problems):
     assert 0.0 <= stats.padding_fraction < 0.5
     for problem, result, truth in zip(batch, results, truths, strict=True):
         single = lf.fit_problem(problem, free, options=FitOptions(n_starts=1))
-        assert result.success and single.success
-        np.testing.assert_allclose(np.asarray(result.rig.lights[0].direction),
-                                   np.asarray(single.rig.lights[0].direction), atol=1e-4)
-        np.testing.assert_allclose(result.values, single.values, rtol=1e-3, atol=1e-4)
-        assert result.chi2 == pytest.approx(single.chi2, rel=1e-4)
-        error = lf.angle_between_deg(result.rig.lights[0].direction, truth)
-        assert error < 4 * result.direction_std_deg[0]
+        assert_member_matches_single(result, single, truth)
 
 
 SHARDED_SCRIPT = textwrap.dedent("""
