@@ -51,7 +51,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from lightfit import init as initial
 from lightfit.numerics import safe_divide
-from lightfit.options import FitOptions
+from lightfit.options import FitOptions, Thresholds
 from lightfit.params import FreeParameters, Parameterization, natural_units
 from lightfit.problem import (
     Problem,
@@ -415,18 +415,19 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
 
 
 def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: Material, numbers: dict,
-            start_costs: jnp.ndarray, options: FitOptions) -> dict:
+            start_costs: jnp.ndarray, options: FitOptions, thresholds: Thresholds | None = None) -> dict:
     """Whether the solution is *adequate*, apart from whether the solver stopped cleanly.
 
     Not adequate when (a) with a noise model, the reduced chi-square (without the robust loss) is above
-    ``options.reduced_chi2_limit(nfree)`` (by default the 99.9% quantile: the data contradict the model at
-    the solution); or (b) a start of the search scored a closed-form cost more than 2% below the
-    solution's own closed-form cost on the same pixels and weights: a better basin exists that the solves
-    did not reach. Neither is judged under a robust loss: it declares outliers expected, and its solution
-    does not minimize the plain cost.
+    ``thresholds.reduced_chi2_limit(nfree)`` (``options``' own when ``thresholds`` is None; by default the
+    99.9% quantile: the data contradict the model at the solution); or (b) a start of the search scored a
+    closed-form cost more than 2% below the solution's own closed-form cost on the same pixels and weights:
+    a better basin exists that the solves did not reach. Neither is judged under a robust loss: it declares
+    outliers expected, and its solution does not minimize the plain cost.
 
     Returns ``adequate``, ``reduced_chi2_plain``, ``best_start_cost`` and ``solution_start_cost``.
     """
+    thresholds = Thresholds.of(options, member.problem.observed.dtype) if thresholds is None else thresholds
     problem = scoring_subset(member.problem)
     nfree = jnp.maximum(numbers["ndata"] - free.size, 1)
     reduced = numbers["chi2_plain"] / nfree
@@ -435,7 +436,7 @@ def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: 
     # (With a robust loss the solution does not minimize the plain cost the starts were scored by.)
     better_basin = (best_start < 0.98 * own) if options.robust is None else jnp.array(False)
     # A robust loss declares outliers expected (an unmodelled shadow): their plain chi-square is no verdict.
-    fits_noise = (reduced <= options.reduced_chi2_limit(nfree)) \
+    fits_noise = (reduced <= thresholds.reduced_chi2_limit(nfree)) \
         if member.problem.noise_known and options.robust is None else jnp.array(True)
     return dict(adequate=fits_noise & ~better_basin, reduced_chi2_plain=reduced, best_start_cost=best_start,
                 solution_start_cost=own)
@@ -510,14 +511,18 @@ def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions
     return _take(stacked, order), _take(starts_material, order), start_costs
 
 
-def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
-    """The whole fit of one member (module docstring); jit- and vmap-able."""
-    return _fit_core(member, free, options)[0]
+def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions,
+               thresholds: Thresholds | None = None) -> EngineOutput:
+    """The whole fit of one member (module docstring); jit- and vmap-able. ``thresholds``: the acceptance
+    levels as arrays (``None``: ``options``' own, as constants)."""
+    return _fit_core(member, free, options, thresholds)[0]
 
 
-def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) -> tuple[EngineOutput, Array]:
+def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
+              thresholds: Thresholds | None = None) -> tuple[EngineOutput, Array]:
     """`fit_member` and the weights its final solve used."""
     problem = member.problem
+    thresholds = Thresholds.of(options, problem.observed.dtype) if thresholds is None else thresholds
     rigs, materials, start_costs = select_starts(member, free, options)
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
@@ -533,9 +538,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
              jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0))
 
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
-    threshold = (options.reduced_chi2_limit(nfree) if options.search_misfit is None
-                 else options.search_misfit)
-    threshold = jnp.asarray(threshold, dtype)
+    threshold = thresholds.search_limit(nfree).astype(dtype)
     # With several lights an adequate fit can still be one of several equally good splits of the light
     # between them (two lights 1 deg apart: one bright, one parked dim 30 deg away, at the same chi-square
     # as a close pair): the first n_starts starts are all solved and the best kept, and the flags judge the
@@ -576,7 +579,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
     final = problem.with_weights(weights)
     rig, material = param.unpack(theta)
     numbers = assess_solution(final, free, rig, material, options)
-    numbers.update(verdict(member, free, rig, material, numbers, start_costs, options))
+    numbers.update(verdict(member, free, rig, material, numbers, start_costs, options, thresholds))
     if options.record_history:
         history, length = _stepped_history(final, param, options)
     else:
@@ -585,19 +588,26 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions) ->
                         history=history, history_length=length, theta=theta, param=param), weights
 
 
-@functools.partial(jax.jit, static_argnames=("free", "options"))
 def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
     """The compiled program: fit every member of a stacked batch (leading axis, vmapped) and return the
-    stacked `EngineOutput`.
+    stacked `EngineOutput`. Its key is ``free`` and ``options.program_key()``, with the shapes; the
+    acceptance levels are inputs (`Thresholds`), so fits that differ only in them share the program.
 
     A batch of one is `fit_member` of that member, unbatched (the same function, without ``vmap``): under
     ``vmap`` every loop and conditional of a member turns into selects that evaluate both sides, and XLA's
     CPU fusion loses the boundary that keeps the shading from being recomputed inside each loop of the
     residuals (`lightfit.problem.materialized`)."""
+    thresholds = Thresholds.of(options, members.problem.observed.dtype)
+    return _fit_program(members, thresholds, free, options.program_key())
+
+
+@functools.partial(jax.jit, static_argnames=("free", "options"))
+def _fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
+                 options: FitOptions) -> EngineOutput:
     if jax.tree_util.tree_leaves(members)[0].shape[0] == 1:
         member = jax.tree_util.tree_map(lambda x: x[0], members)
-        return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options))
-    return jax.vmap(lambda member: fit_member(member, free, options))(members)
+        return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options, thresholds))
+    return jax.vmap(lambda member: fit_member(member, free, options, thresholds))(members)
 
 
 def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:

@@ -1,4 +1,5 @@
-"""`FitOptions`: how a fit is solved (static data: every field is part of the compiled program's key).
+"""`FitOptions`: how a fit is solved (static data: every field but the acceptance levels, which travel as
+`Thresholds` arrays, is part of the compiled program's key).
 
 Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
 (``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is
@@ -16,9 +17,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, Literal
 
+import equinox as eqx
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jaxtyping import Array, Float
 
 from lightfit.numerics import chi2_quantile_999
 from lightfit.scene import InvalidSceneError
@@ -36,7 +39,7 @@ LINEAR_SOLVERS: dict[str, Callable[[], lx.AbstractLinearSolver]] = {
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
-    """How to solve (all static).
+    """How to solve (static; ``search_misfit`` and ``accept_chi2`` reach the engine as `Thresholds`).
 
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
@@ -134,10 +137,12 @@ class FitOptions:
     def reduced_chi2_limit(self, nfree):
         """The largest acceptable reduced chi-square for ``nfree`` degrees of freedom (see ``accept_chi2``);
         jnp, so device code and host formatting share it."""
-        if self.accept_chi2 is not None:
-            return jnp.asarray(self.accept_chi2, jnp.result_type(float))
-        nfree = jnp.maximum(jnp.asarray(nfree, jnp.result_type(float)), 1.0)
-        return chi2_quantile_999(nfree) / nfree
+        return Thresholds.of(self).reduced_chi2_limit(nfree)
+
+    def program_key(self) -> FitOptions:
+        """These options without the values `Thresholds` carries as arrays (``search_misfit``,
+        ``accept_chi2``): the compiled engine program's key, so fits that differ only in those share it."""
+        return dataclasses.replace(self, search_misfit=None, accept_chi2=None)
 
     def for_engine(self) -> FitOptions:
         """These options with the host-only ``edge_band`` (used when pixels are gathered, never on the
@@ -166,3 +171,36 @@ class FitOptions:
         if self.solver == "gn":
             return optx.GaussNewton(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
         return optx.Dogleg(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)
+
+
+class Thresholds(eqx.Module):
+    """`FitOptions`' acceptance levels as arrays, inputs of the compiled engine program rather than part of
+    its key (a fit with another ``accept_chi2`` or ``search_misfit`` compiles nothing). NaN stands for the
+    option's ``None`` (its default rule).
+
+    Attributes:
+        search_misfit: ``()`` the misfit ratio above which further starts are solved (NaN: the acceptance
+            limit).
+        accept_chi2: ``()`` the largest acceptable reduced chi-square (NaN: the 99.9% quantile of a
+            chi-square with ``nfree`` degrees of freedom, over ``nfree``).
+    """
+
+    search_misfit: Float[Array, ""]
+    accept_chi2: Float[Array, ""]
+
+    @classmethod
+    def of(cls, options: FitOptions, dtype=None) -> Thresholds:
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        def value(x):
+            return jnp.asarray(jnp.nan if x is None else x, dtype)
+
+        return cls(value(options.search_misfit), value(options.accept_chi2))
+
+    def reduced_chi2_limit(self, nfree):
+        """The largest acceptable reduced chi-square for ``nfree`` degrees of freedom (``accept_chi2``)."""
+        nfree = jnp.maximum(jnp.asarray(nfree, self.accept_chi2.dtype), 1.0)
+        return jnp.where(jnp.isnan(self.accept_chi2), chi2_quantile_999(nfree) / nfree, self.accept_chi2)
+
+    def search_limit(self, nfree):
+        """The misfit ratio above which the search solves further starts (``search_misfit``)."""
+        return jnp.where(jnp.isnan(self.search_misfit), self.reduced_chi2_limit(nfree), self.search_misfit)

@@ -115,23 +115,36 @@ def test_misfit_ratio_tells_noise_from_misfit(sphere):
 
 def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
     """An easy capture stops after the best-scored start (its fit is adequate), and gives the same answer as
-    solving every start of the search would (the forced search: ``search_misfit`` tiny)."""
+    solving every start of the search would (the forced search: ``search_misfit`` tiny). The acceptance
+    levels are inputs of the engine program, not its key: the forced search and a fit with an acceptance
+    level the data fail (``accept_chi2`` 0.5: inadequate, not a success) compile no engine program."""
     observation, noise = photograph(sphere, PHONG, TRUTH, camera(48), seed=5)
-    quick = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise)
-    full = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise,
-                               options=lf.FitOptions(search_misfit=1e-6))
+
+    def fit(options):
+        before = len(_COMPILES)
+        result = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise,
+                                     options=options)
+        return result, [name for name in _COMPILES[before:] if "fit_program" in name]
+
+    quick, _ = fit(lf.FitOptions())
+    full, compiled_full = fit(lf.FitOptions(search_misfit=1e-6))
+    strict, compiled_strict = fit(lf.FitOptions(accept_chi2=0.5))
     assert quick.success and full.success
     assert quick.starts == 1 and full.starts == 2 * lf.FitOptions().n_starts  # with the reserve
     assert quick.chi2 == pytest.approx(full.chi2, rel=1e-4)
     assert lf.angle_between_deg(quick.rig.lights[0].direction, full.rig.lights[0].direction) \
         < 0.1 * quick.direction_std_deg[0]
+    assert not strict.success and "inadequate" in strict.status
+    assert strict.chi2 == pytest.approx(quick.chi2, rel=1e-4)
+    assert compiled_full == [] and compiled_strict == [], (compiled_full, compiled_strict)
 
 
 def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
     """A second capture with another number of object pixels in the same pixel bucket (a slightly larger
-    object, 64^2) reuses every compiled program of the whole fit (rasterize, build, engine, result), and so
-    does a repeated fit with the convergence history recorded."""
-    cam = camera(64)
+    object, 48^2: 1304 and 1396 pixels, both in the 1536 bucket) reuses every compiled program of the whole
+    fit (rasterize, build, engine, result), and so does a repeated fit with the convergence history recorded.
+    (48^2, the size of this module's other fits, so the engine programs are shared with them.)"""
+    cam = camera(48)
     small = lf.Mesh.from_arrays(np.asarray(sphere.vertices), np.asarray(sphere.faces),
                                 vertex_normals=np.asarray(sphere.vertex_normals))
     large = lf.Mesh.from_arrays(1.03 * np.asarray(sphere.vertices), np.asarray(sphere.faces),
@@ -149,10 +162,10 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
                                          options=options)
             fits.append((options.record_history, mesh is large, len(_COMPILES) - before, result))
     assert all(result.success for *_, result in fits)
-    first, second, third = fits[0][2], fits[1][2], fits[2][2]
-    assert first > 0 and second == 0 and third == 0, [f[2] for f in fits]
-    # with history: compiled once, at fits[3]
-    assert fits[4][2] == 0 and fits[5][2] == 0, [f[2] for f in fits]
+    counts = [f[2] for f in fits]
+    # The default program may come compiled from this module's earlier 48^2 fits; the history program is
+    # new here (compiled at fits[3]: the counter counts), and neither compiles again for the other captures.
+    assert counts[3] > 0 and counts[1:3] == [0, 0] and counts[4:] == [0, 0], counts
     assert fits[4][3].history is not None and len(fits[4][3].history) >= 2
 
 
