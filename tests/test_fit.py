@@ -62,16 +62,19 @@ DIRECTION = unit([0.45, 0.55, 0.8])
 
 
 def test_single_directional_light_recovered_from_default_init(sphere):
-    """1 directional + ambient + Phong (n = 32), 128^2, sigma = 1% of peak: direction error < 0.1 deg,
-    intensities < 1% relative, n < 3% relative, starting from the closed-form initialization."""
+    """1 directional + ambient + Phong (n = 32), 64^2, sigma = 1% of peak: direction error < 0.2 deg (the
+    reported standard error is 0.05 deg: a 4-sigma bound), intensities < 1% relative, n < 3% relative,
+    starting from the closed-form initialization. (64^2 shares its compiled program with this module's other
+    one-view 64^2 fits; at 128^2 the standard error is 0.023 deg.)"""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))],
                         lf.AmbientLight((0.05, 0.06, 0.07)))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(128)], 0.01)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(64)], 0.01)
     start_material = lf.Material(ka=1.0, kd=PHONG.kd, ks=0.3, shininess=10.0)  # n starts far from the truth
     result = lf.fit_observations(sphere, start_material, observations, kinds=("directional",), noise=noise)
     assert result.success, result.status
     light = result.rig.lights[0]
-    assert angle_deg(light.direction, DIRECTION) < 0.1
+    assert angle_deg(light.direction, DIRECTION) < 0.2
+    assert result.direction_std_deg[0] < 0.06  # the bound above is ~4 standard errors
     np.testing.assert_allclose(np.asarray(light.intensity), [0.9, 0.8, 0.7], rtol=0.01)
     np.testing.assert_allclose(np.asarray(result.rig.ambient.intensity), [0.05, 0.06, 0.07], rtol=0.05)
     assert abs(float(result.material.shininess) / 32.0 - 1.0) < 0.03
