@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -30,20 +31,30 @@ SIZE = 48
 
 
 def test_nonnegative_solve_matches_scipy_nnls():
+    """200 random designs of 2-5 columns (about half the true coefficients negative, so constraints bind):
+    within 1% of SciPy's NNLS cost. The designs of one size are solved as one batch (the function's
+    leading axes), under jit, as the search calls it."""
     rng = np.random.default_rng(0)
-    worst = 0.0
+    designs: dict[int, list] = {}
     for _ in range(200):
         n = int(rng.integers(2, 6))
         a = rng.normal(size=(40, n)) + (rng.uniform() < 0.5) * 2.0  # some positively correlated designs
         x_true = rng.normal(size=n)  # about half the true coefficients negative: constraints bind
         b = a @ x_true + 0.1 * rng.normal(size=40)
-        expected, _ = scipy_optimize.nnls(a, b)
-        gram, rhs = a.T @ a, a.T @ b
-        x = np.asarray(nonnegative_solve(jnp.asarray(gram, jnp.float32), jnp.asarray(rhs, jnp.float32)))
-        assert np.all(x >= 0)
-        cost, best = np.sum((a @ x - b) ** 2), np.sum((a @ expected - b) ** 2)
-        worst = max(worst, (cost - best) / best)
-    assert worst < 0.01, f"worst relative excess cost over NNLS {worst:.3g}"
+        designs.setdefault(n, []).append((a, b))
+    solve = jax.jit(nonnegative_solve)
+    worst, count = 0.0, 0
+    for group in designs.values():
+        grams = np.stack([a.T @ a for a, _ in group]).astype(np.float32)
+        rhss = np.stack([a.T @ b for a, b in group]).astype(np.float32)
+        solutions = np.asarray(solve(jnp.asarray(grams), jnp.asarray(rhss)))
+        for (a, b), x in zip(group, solutions, strict=True):
+            expected, _ = scipy_optimize.nnls(a, b)
+            assert np.all(x >= 0)
+            cost, best = np.sum((a @ x - b) ** 2), np.sum((a @ expected - b) ** 2)
+            worst = max(worst, (cost - best) / best)
+            count += 1
+    assert count == 200 and worst < 0.01, f"worst relative excess cost over NNLS {worst:.3g}"
 
 
 def _case(placements, *, scene="sphere", specular=False, shininess=1.0, bits=16, views=1, seed=1):
