@@ -90,19 +90,17 @@ def _reference_blocked(triangles, origin, target, at_infinity):
     """Independent reference: intersect the segment with each triangle's plane, then test the hit point
     with same-side edge tests (no Moeller-Trumbore)."""
     direction = target if at_infinity else target - origin
-    for a, b, c in triangles:
-        n = np.cross(b - a, c - a)
-        denominator = n @ direction
-        if abs(denominator) < 1e-15:
-            continue
-        t = n @ (a - origin) / denominator
-        if t <= 0 or (not at_infinity and t >= 1):
-            continue
-        p = origin + t * direction
-        if (np.cross(b - a, p - a) @ n >= 0 and np.cross(c - b, p - b) @ n >= 0
-                and np.cross(a - c, p - c) @ n >= 0):
-            return True
-    return False
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]  # every triangle at once (NumPy, float64)
+    n = np.cross(b - a, c - a)
+    denominator = n @ direction
+    parallel = np.abs(denominator) < 1e-15
+    t = np.einsum("ij,ij->i", n, a - origin) / np.where(parallel, 1.0, denominator)
+    ahead = ~parallel & (t > 0) & (at_infinity | (t < 1))
+    p = origin + t[:, None] * direction
+    inside = ((np.einsum("ij,ij->i", np.cross(b - a, p - a), n) >= 0)
+              & (np.einsum("ij,ij->i", np.cross(c - b, p - b), n) >= 0)
+              & (np.einsum("ij,ij->i", np.cross(a - c, p - c), n) >= 0))
+    return bool(np.any(ahead & inside))
 
 
 @pytest.mark.parametrize("light", ["directional", "point"])
