@@ -270,8 +270,7 @@ def _weighted_sum(data, rig, material, weights, shade_fn, effects):
     return jnp.sum(weights * shade_fn(data, rig, material, effects))
 
 
-# Module-level jits with the shading function and the effects static: cases of one structure share a program.
-_loss = jax.jit(_weighted_sum, static_argnames=("shade_fn", "effects"))
+# A module-level jit with the shading function and the effects static: cases of one structure share a program.
 _loss_gradient = jax.jit(jax.grad(_weighted_sum, argnums=(1, 2)), static_argnames=("shade_fn", "effects"))
 
 
@@ -283,16 +282,15 @@ def _gradient_and_central_differences(shade_fn, data, rig, material, effects, st
     weights = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, shape), flat.dtype)
     x0 = np.asarray(flat)
     steps = step * np.maximum(1.0, np.abs(x0))
-    numeric = np.empty_like(x0)
-    for i in range(x0.size):
-        values = []
-        for sign in (1.0, -1.0):
-            x = x0.copy()
-            x[i] += sign * steps[i]
-            values.append(
-                float(_loss(data, *unravel(jnp.asarray(x)), weights, shade_fn=shade_fn, effects=effects))
-            )
-        numeric[i] = (values[0] - values[1]) / (2 * steps[i])
+    # Every perturbed point (+step, -step per parameter) evaluated by one compiled program: `lax.map` runs
+    # the same per-point loss in sequence (no batching, so each value is what a single call returns).
+    perturbed = np.repeat(x0[None], 2 * x0.size, axis=0)
+    perturbed[0::2][np.arange(x0.size), np.arange(x0.size)] += steps
+    perturbed[1::2][np.arange(x0.size), np.arange(x0.size)] -= steps
+    evaluate = jax.jit(lambda data, points: jax.lax.map(
+        lambda x: _weighted_sum(data, *unravel(x), weights, shade_fn=shade_fn, effects=effects), points))
+    values = np.asarray(evaluate(data, jnp.asarray(perturbed)))
+    numeric = (values[0::2] - values[1::2]) / (2 * steps)
     grad = _loss_gradient(data, rig, material, weights, shade_fn=shade_fn, effects=effects)
     return np.asarray(ravel_pytree(grad)[0]), numeric, flat
 
