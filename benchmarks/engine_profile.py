@@ -31,6 +31,7 @@ import lightfit as lf  # noqa: E402
 from benchmarks.engine import NOISE, Scene  # noqa: E402
 from lightfit import engine as E  # noqa: E402
 from lightfit.fitting import engine_input  # noqa: E402
+from lightfit.options import Thresholds  # noqa: E402
 from lightfit.params import Parameterization  # noqa: E402
 from lightfit.problem import residuals_and_jacobian  # noqa: E402
 from lightfit.uncertainty import result_from_output  # noqa: E402
@@ -96,7 +97,8 @@ def profile(size: int, repeats: int, log) -> None:
 
     def assess(pr, rig, material):
         numbers = E.assess_solution(pr, free, rig, material, options)
-        numbers.update(E.verdict(member, free, rig, material, numbers, costs[0], options))
+        numbers.update(E.verdict(member, free, rig, material, numbers, costs[0], options,
+                                 Thresholds.of(options, pr.observed.dtype)))
         return numbers
 
     assess_j = jax.jit(assess)

@@ -415,19 +415,18 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
 
 
 def verdict(member: EngineInput, free: FreeParameters, rig: LightRig, material: Material, numbers: dict,
-            start_costs: jnp.ndarray, options: FitOptions, thresholds: Thresholds | None = None) -> dict:
+            start_costs: jnp.ndarray, options: FitOptions, thresholds: Thresholds) -> dict:
     """Whether the solution is *adequate*, apart from whether the solver stopped cleanly.
 
     Not adequate when (a) with a noise model, the reduced chi-square (without the robust loss) is above
-    ``thresholds.reduced_chi2_limit(nfree)`` (``options``' own when ``thresholds`` is None; by default the
-    99.9% quantile: the data contradict the model at the solution); or (b) a start of the search scored a
+    ``thresholds.reduced_chi2_limit(nfree)`` (by default the 99.9% quantile: the data contradict the model
+    at the solution); or (b) a start of the search scored a
     closed-form cost more than 2% below the solution's own closed-form cost on the same pixels and weights:
     a better basin exists that the solves did not reach. Neither is judged under a robust loss: it declares
     outliers expected, and its solution does not minimize the plain cost.
 
     Returns ``adequate``, ``reduced_chi2_plain``, ``best_start_cost`` and ``solution_start_cost``.
     """
-    thresholds = Thresholds.of(options, member.problem.observed.dtype) if thresholds is None else thresholds
     problem = scoring_subset(member.problem)
     nfree = jnp.maximum(numbers["ndata"] - free.size, 1)
     reduced = numbers["chi2_plain"] / nfree
@@ -512,17 +511,16 @@ def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions
 
 
 def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions,
-               thresholds: Thresholds | None = None) -> EngineOutput:
+               thresholds: Thresholds) -> EngineOutput:
     """The whole fit of one member (module docstring); jit- and vmap-able. ``thresholds``: the acceptance
-    levels as arrays (``None``: ``options``' own, as constants)."""
+    levels as arrays (`Thresholds.of` the options)."""
     return _fit_core(member, free, options, thresholds)[0]
 
 
 def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
-              thresholds: Thresholds | None = None) -> tuple[EngineOutput, Array]:
+              thresholds: Thresholds) -> tuple[EngineOutput, Array]:
     """`fit_member` and the weights its final solve used."""
     problem = member.problem
-    thresholds = Thresholds.of(options, problem.observed.dtype) if thresholds is None else thresholds
     rigs, materials, start_costs = select_starts(member, free, options)
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
@@ -666,7 +664,8 @@ def solve_rig(problem: Problem, free: FreeParameters, *, options: FitOptions = F
     """
     member = EngineInput(jax.lax.stop_gradient(problem), template, jnp.asarray(use_start),
                          NoiseParameters.of(noise, problem.observed.dtype))
-    out, weights = _fit_core(member, free, dataclasses.replace(options, record_history=False))
+    out, weights = _fit_core(member, free, dataclasses.replace(options, record_history=False),
+                             Thresholds.of(options, problem.observed.dtype))
     final = problem.with_weights(jax.lax.stop_gradient(weights))
     theta = _implicit_optimum(out.theta, final, out.param, options)
     return out.param.unpack(theta)

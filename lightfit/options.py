@@ -191,6 +191,7 @@ class Thresholds(eqx.Module):
     @classmethod
     def of(cls, options: FitOptions, dtype=None) -> Thresholds:
         dtype = jnp.result_type(float) if dtype is None else dtype
+
         def value(x):
             return jnp.asarray(jnp.nan if x is None else x, dtype)
 
