@@ -513,10 +513,6 @@ def fit_capture_per_image(capture, *, options: PerImageOptions = PerImageOptions
                                 noise_known=noise_known)
 
 
-#: Relative standard error of ``n`` above which the highlight is said not to constrain it (as the engine).
-_LOOSE_SHININESS = 0.5
-
-
 def per_image_fit_result(result: PerImageResult, view_names, *, precision: str = "f32",
                          accept_chi2: float | None = None):
     """The per-image fit as a `lightfit.result.FitResult`, so that `lightfit.report` and the command's
@@ -534,7 +530,7 @@ def per_image_fit_result(result: PerImageResult, view_names, *, precision: str =
     from lightfit.options import FitOptions
     from lightfit.result import FitResult
     from lightfit.scene import AmbientLight, LightRig
-    from lightfit.uncertainty import correlation_of
+    from lightfit.uncertainty import correlation_of, shininess_flag
 
     names_of_views = tuple(str(name) for name in view_names)
     K = result.directions.shape[0]
@@ -562,11 +558,10 @@ def per_image_fit_result(result: PerImageResult, view_names, *, precision: str =
     limit = float(options.reduced_chi2_limit(nfree))
     judged = result.noise_known and result.robust is None
     flags = []
-    loose_n = result.specular and (not constrained[-1]
-                                   or result.shininess_std > _LOOSE_SHININESS * result.shininess)
-    if loose_n:
-        flags.append(f"no highlight visible: shininess not constrained (n = {result.shininess:.3g}, relative "
-                     f"standard error {result.shininess_std / max(result.shininess, 1e-12):.2g})")
+    shininess = shininess_flag(result.shininess, result.shininess_std, constrained[-1]) \
+        if result.specular else None
+    if shininess is not None:
+        flags.append(shininess)
     loose = [name for name, ok in zip(names, constrained, strict=True) if not ok and "shininess" not in name]
     if loose:
         flags.append("not constrained by the data: " + ", ".join(loose))

@@ -167,11 +167,9 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
                              "would); the fit tried both and kept the better, which may be noise")
     if free.shininess:
         k = names.index("material.shininess")
-        relative = std[k] / max(values[k], 1e-12)
-        if not constrained[k] or relative > _LOOSE_SHININESS:
-            detail = (f"relative standard error {relative:.2g}" if constrained[k]
-                      else "the data carry no information on it")
-            flags.append(f"no highlight visible: shininess not constrained (n = {values[k]:.3g}, {detail})")
+        flag = shininess_flag(values[k], std[k], constrained[k])
+        if flag is not None:
+            flags.append(flag)
             explained.add("material.shininess")
     loose = [name for name, ok in zip(names, constrained, strict=True) if not ok and name not in explained]
     if loose:
@@ -188,6 +186,17 @@ def _flags(numbers: dict, free: FreeParameters, rig: LightRig, names, values, st
         flags.append(f"reduced chi-square is {reduced_chi2:.2f} with a known noise model: the model does not "
                      "explain the photos (unmodelled shadows or interreflection, wrong material or rig?)")
     return tuple(flags)
+
+
+def shininess_flag(value: float, std: float, constrained: bool) -> str | None:
+    """The flag for a fitted shininess ``n = value`` that the data do not constrain (not constrained at all,
+    or a relative standard error above `_LOOSE_SHININESS`: no highlight visible), else ``None``."""
+    relative = std / max(value, 1e-12)
+    if constrained and not relative > _LOOSE_SHININESS:  # (a NaN standard error raises no flag, as before)
+        return None
+    detail = (f"relative standard error {relative:.2g}" if constrained
+              else "the data carry no information on it")
+    return f"no highlight visible: shininess not constrained (n = {value:.3g}, {detail})"
 
 
 def inadequacy(numbers: dict, options, noise_known: bool, nfree: int) -> str:
