@@ -39,7 +39,6 @@ central difference). The final weights are held fixed.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import equinox as eqx
 import jax
@@ -50,6 +49,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
 from lightfit import init as initial
+from lightfit.compiler import jit
 from lightfit.numerics import safe_divide
 from lightfit.options import FitOptions, Thresholds
 from lightfit.params import FreeParameters, Parameterization, natural_units
@@ -258,7 +258,7 @@ def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
     return param, theta, cost, r, status_index(solution.result), solution.stats["num_steps"]
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
+@jit(static_argnames=("options",))
 def solve_starts(problem: Problem, params: Parameterization, options: FitOptions):
     """Solve one problem from a batch of anchors (leading axis of ``params``): the scaled parameterizations,
     ``theta``, cost, status index and steps per start. The solve alone (benchmarks, tests)."""
@@ -267,7 +267,7 @@ def solve_starts(problem: Problem, params: Parameterization, options: FitOptions
     return param, theta, cost, status, steps
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
+@jit(static_argnames=("options",))
 def solve_many(problems: Problem, params: Parameterization, options: FitOptions):
     """Independent solves of a stacked batch of problems, each from its own anchor (leading axes): the
     scaled parameterization, ``theta``, cost, status index and steps per member."""
@@ -599,7 +599,7 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
     return _fit_program(members, thresholds, free, options.program_key())
 
 
-@functools.partial(jax.jit, static_argnames=("free", "options"))
+@jit(static_argnames=("free", "options"))
 def _fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
                  options: FitOptions) -> EngineOutput:
     if jax.tree_util.tree_leaves(members)[0].shape[0] == 1:

@@ -47,7 +47,6 @@ covariance is the sandwich estimate ``H^-1 M H^-1`` with ``H = J^T W J`` (``W`` 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import equinox as eqx
@@ -55,6 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lightfit.compiler import jit
 from lightfit.effects import Effects
 from lightfit.numerics import safe_normalize
 from lightfit.raster import GBuffer
@@ -303,7 +303,7 @@ def _block_dense(A, B, C):
     return jnp.block([[top, Bf], [Bf.T, C]])
 
 
-@functools.partial(jax.jit, static_argnames=("effects", "options", "noise_known"))
+@jit(static_argnames=("effects", "options", "noise_known"))
 def _program(anchor: _Anchor, observed, weights, valid, gbuffer: GBuffer, effects: Effects,
              options: PerImageOptions, noise_known: bool):
     """The whole fit as one compiled program with one loop (module docstring, **One program**): every IRLS

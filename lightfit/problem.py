@@ -29,7 +29,6 @@ deviations from 0 and from full scale the two agree to float precision.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import equinox as eqx
@@ -38,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from lightfit.compiler import jit
 from lightfit.effects import Effects
 from lightfit.numerics import clipped_normal_mean, clipped_normal_mean_and_slope, safe_divide
 from lightfit.raster import GBuffer, rasterize, silhouette_band
@@ -164,7 +164,7 @@ def to_linear(pixels: np.ndarray, sensor: Sensor) -> np.ndarray:
     return srgb_to_linear_np(pixels) if sensor.srgb else np.asarray(pixels, dtype=np.float64)
 
 
-@functools.partial(jax.jit, static_argnames=("keep_vertices",))
+@jit(static_argnames=("keep_vertices",))
 def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, keep_vertices: bool) -> GBuffer:
     """The rows ``index`` (flat pixel indices into the views' images laid end to end) of all views' G-buffers
     as one ``(P,)`` G-buffer. One compiled gather per (view shapes, bucket): no eager ops per pixel count."""

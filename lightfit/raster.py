@@ -41,14 +41,13 @@ triangle and in front of the near plane.
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from lightfit.compiler import jit
 from lightfit.numerics import safe_divide, safe_normalize
 from lightfit.scene import Camera, InvalidSceneError, Mesh
 
@@ -384,7 +383,7 @@ def _pixel_rays(K_inv: Array, rows: Array, cols: Array) -> Array:
     return (cols[..., None] * K_inv[:, 0] + rows[..., None] * K_inv[:, 1] + K_inv[:, 2])
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "tile_size", "near", "orthographic"))
+@jit(static_argnames=("width", "height", "tile_size", "near", "orthographic"))
 def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 T"],
              K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float,
              orthographic: bool = False):
@@ -451,7 +450,7 @@ def _vertex_albedo(mesh: Mesh) -> Float[Array, "V 3"]:
     return jnp.ones_like(mesh.vertices)
 
 
-@functools.partial(jax.jit, static_argnames=("smooth_normals",))
+@jit(static_argnames=("smooth_normals",))
 def _attributes(mesh: Mesh, camera: Camera, visible: Int[Array, " N"], *, smooth_normals: bool) -> GBuffer:
     height, width = camera.height, camera.width
     rows, cols = jnp.divmod(jnp.arange(height * width), width)

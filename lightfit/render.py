@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import functools
-
-import jax
 from jaxtyping import Array, Float
 
+from lightfit.compiler import jit
 from lightfit.effects import Effects
 from lightfit.raster import GBuffer, rasterize
 from lightfit.scene import Camera, LightRig, Material, Scene
@@ -15,7 +13,7 @@ from lightfit.shading import shade
 from lightfit.shadows import with_visibility
 
 
-@functools.partial(jax.jit, static_argnames=("effects",))
+@jit(static_argnames=("effects",))
 def render_gbuffer(gbuffer: GBuffer, rig: LightRig, material: Material, sensor: Sensor, effects: Effects
                    ) -> Float[Array, "... 3"]:
     """Shade and expose a G-buffer: pixel values ``(..., 3)`` in ``[0, 1]``, 0 on background.

@@ -14,13 +14,13 @@ weigh 1 and the covariance is scaled by the reduced chi-square.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lightfit.compiler import jit
 from lightfit.engine import NoiseParameters, assess_solution, covariance_from_jacobian
 from lightfit.geometry import angle_between_deg
 from lightfit.params import FreeParameters, Parameterization, natural_units
@@ -307,7 +307,7 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
         noise_known=noise_known, history=history, misfit_ratio=float(numbers["misfit"]))
 
 
-@functools.partial(jax.jit, static_argnames=("free", "options"))
+@jit(static_argnames=("free", "options"))
 def _assess_jit(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, options):
     return assess_solution(problem, free, rig, material, options)
 
@@ -351,7 +351,7 @@ class CramerRaoBound:
     direction_std_deg: tuple[float | None, ...]
 
 
-@functools.partial(jax.jit, static_argnames=("free", "srgb"))
+@jit(static_argnames=("free", "srgb"))
 def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, noise_values, srgb):
     param = Parameterization.anchored(rig, material, free, problem.length_scale)
     rig, material = param.unpack(param.zeros())

@@ -1,0 +1,102 @@
+"""How lightfit's programs are compiled: one place for the XLA compiler options, and the ``jit`` that applies
+them (a drop-in for ``jax.jit``, used by every jitted function of the package).
+
+Why options at all: on XLA's CPU backend a fit is compile-bound. The engine program of a 64² one-light fit
+takes ~20 s of XLA compilation on a 2-core CPU and ~0.1 s per run, and every new static structure (light
+kinds, effects, free parameters, options, precision, pixel bucket) compiles its own. XLA:CPU's MLIR fusion
+emitters spend much of that time generating and optimizing kernel IR; its classic (LLVM IR) emitters,
+``xla_cpu_use_fusion_emitters=False``, compile the same program in ~40% less time with runs as fast
+(`benchmarks/results/suite_time_cpu.md`, session 7). The option is a CPU codegen choice: other backends
+ignore it.
+
+The options are settled once, at the first call of a lightfit program (importing lightfit neither starts a
+backend nor fixes anything before the user has configured JAX): a trivial program is compiled with them on the
+default backend, and a jaxlib that does not know one of them gets none, i.e. plain ``jax.jit`` behaviour,
+never an error. ``LIGHTFIT_XLA_OPTIONS=default`` (the default) or ``off`` chooses. The persistent compilation
+cache keys a program on its options too, so a cached program is never one compiled with other options.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+OPTIONS_ENV = "LIGHTFIT_XLA_OPTIONS"
+# The options lightfit's programs are compiled with (XLA DebugOptions fields, by name).
+DEFAULT_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+
+
+def supported(options: dict[str, Any]) -> bool:
+    """Whether this jaxlib compiles a program with ``options`` (tried on a trivial one, default backend)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(np.float32(0)).compile()
+    except (TypeError, ValueError, RuntimeError):  # jit without the argument, or "No such compile option"
+        return False
+    return True
+
+
+@functools.cache
+def compiler_options() -> dict[str, Any]:
+    """The options every lightfit program is compiled with: `DEFAULT_OPTIONS` where this jaxlib supports
+    them and ``$LIGHTFIT_XLA_OPTIONS`` is not ``off``, else none (``{}``). Settled once per process."""
+    choice = os.environ.get(OPTIONS_ENV, "default").strip().lower()
+    if choice in {"off", "none", "0", "false", "no"}:
+        return {}
+    if choice not in {"", "default", "on", "1", "true", "yes"}:
+        raise ValueError(f"${OPTIONS_ENV}: expected 'default' or 'off', got {choice!r}")
+    return dict(DEFAULT_OPTIONS) if supported(DEFAULT_OPTIONS) else {}
+
+
+try:  # whether no transformation is tracing: JAX accepts compiler options only on a top-level jit
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:  # pragma: no cover - a JAX without it: judge by the arguments
+    _trace_state_clean = None
+
+
+def _at_top_level(args, kwargs) -> bool:
+    if _trace_state_clean is not None:
+        return _trace_state_clean()
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
+
+
+class _LazyJit:
+    """``jax.jit(fun, **kwargs)`` with `compiler_options`, made at the first use (call, ``lower``, ...).
+
+    Called under another transformation (inside a user's ``jax.jit``, ``grad`` or ``vmap``) it is the plain
+    ``jax.jit(fun, **kwargs)``: JAX takes compiler options only on the outermost jit, and the outer program's
+    compilation is the one that counts."""
+
+    def __init__(self, fun: Callable, kwargs: dict[str, Any]):
+        functools.update_wrapper(self, fun)
+        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self._plain = jax.jit(fun, **kwargs)
+
+    def _compiled(self):
+        if self._jitted is None:
+            options = compiler_options()
+            self._jitted = jax.jit(self._fun, **self._kwargs, compiler_options=options) if options \
+                else self._plain
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        if not _at_top_level(args, kwargs):
+            return self._plain(*args, **kwargs)
+        return self._compiled()(*args, **kwargs)
+
+    def __getattr__(self, name: str):  # lower, trace, eval_shape, _cache_size, clear_cache, ...
+        if name.startswith("__") or name in {"_fun", "_kwargs", "_jitted", "_plain"}:
+            raise AttributeError(name)
+        return getattr(self._compiled(), name)
+
+
+def jit(fun: Callable | None = None, **kwargs):
+    """``jax.jit`` with lightfit's `compiler_options`: ``@jit``, ``@jit(static_argnames=...)`` or
+    ``jit(fun, ...)``; the same keyword arguments as ``jax.jit``."""
+    if fun is None:
+        return functools.partial(jit, **kwargs)
+    return _LazyJit(fun, kwargs)
