@@ -10,17 +10,18 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import lightfit as lf
+from lightfit.compiler import jit
 from lightfit.numerics import clamp01, dot, positive_part, safe_divide, safe_normalize
 
 # One jit per function: hypothesis calls these many times with the same shapes.
-norm = jax.jit(lf.safe_norm)
-normalize = jax.jit(lf.safe_normalize)
-power = jax.jit(lf.safe_pow)
-divide = jax.jit(safe_divide)
-grad_norm = jax.jit(jax.grad(lf.safe_norm))
-jac_normalize = jax.jit(jax.jacfwd(lf.safe_normalize))
-grad_power = jax.jit(jax.grad(lf.safe_pow, argnums=(0, 1)))
-grad_divide = jax.jit(jax.grad(safe_divide, argnums=(0, 1)))
+norm = jit(lf.safe_norm)
+normalize = jit(lf.safe_normalize)
+power = jit(lf.safe_pow)
+divide = jit(safe_divide)
+grad_norm = jit(jax.grad(lf.safe_norm))
+jac_normalize = jit(jax.jacfwd(lf.safe_normalize))
+grad_power = jit(jax.grad(lf.safe_pow, argnums=(0, 1)))
+grad_divide = jit(jax.grad(safe_divide, argnums=(0, 1)))
 
 finite_floats = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, width=32)
 vectors = st.lists(finite_floats, min_size=3, max_size=3).map(lambda v: np.asarray(v, dtype=np.float32))
@@ -135,7 +136,10 @@ def test_safe_divide_matches_division_with_finite_gradients(a, b):
     if b == 0:
         assert got == 0.0
     else:
-        np.testing.assert_allclose(got, np.float32(a) / np.float32(b), rtol=1e-6, atol=0)
+        # XLA's CPU backend flushes subnormal floats to zero (inputs and results): below the smallest
+        # normal float32 the quotient may read 0.
+        np.testing.assert_allclose(got, np.float32(a) / np.float32(b), rtol=1e-6,
+                                   atol=np.finfo(np.float32).tiny)
     assert all(np.isfinite(float(g)) for g in grad_divide(np.float32(a), np.float32(b)))
 
 
@@ -166,7 +170,7 @@ def test_dot_jacobian_is_right_under_jit(pixels):
         return positive_part(dot(normals, to_light))[:, None] * albedo * jnp.exp(q[2:5])
 
     q = jnp.zeros(8, jnp.float32)
-    jitted = np.asarray(jax.jit(jax.jacfwd(diffuse))(q)).reshape(-1, 8)
+    jitted = np.asarray(jit(jax.jacfwd(diffuse))(q)).reshape(-1, 8)
     eager = np.asarray(jax.jacfwd(diffuse)(q)).reshape(-1, 8)
     np.testing.assert_allclose(jitted, eager, rtol=0, atol=1e-5)
     assert np.all(eager[:, 5:] == 0.0)
