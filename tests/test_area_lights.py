@@ -3,11 +3,11 @@ within its tolerance of an independently written analytic reference (Lambert's p
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
 
 import lightfit as lf
+from lightfit.compiler import jit
 from lightfit.scene import area_samples_for
 
 
@@ -76,7 +76,7 @@ def _shaded(light: lf.AreaLight, point, normal) -> float:
     surface = lf.Surface(*(np.asarray(x, np.float64)[None] for x in (point, normal, np.ones(3), normal)))
     effects = lf.Effects(light_kinds=("area",), ambient=False)
     rig = lf.LightRig([light])
-    return float(np.asarray(jax.jit(lf.shade_surface, static_argnames="effects")(
+    return float(np.asarray(jit(lf.shade_surface, static_argnames="effects")(
         surface, rig, lf.Material(ka=0.0, kd=1.0), effects))[0, 0])
 
 

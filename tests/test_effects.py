@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import lightfit as lf
+from lightfit.compiler import jit
 
 TRANSCENDENTAL = {"pow", "log", "exp", "exp2", "log1p", "expm1"}
 
@@ -219,7 +217,7 @@ def _rigs(dtype_source):
 def test_new_light_and_material_values_do_not_retrace(gbuffer):
     effects = lf.Effects(light_kinds=("directional", "point"), specular=True)
 
-    @functools.partial(jax.jit, static_argnames="effects")
+    @jit(static_argnames="effects")
     @eqx.debug.assert_max_traces(max_traces=1)
     def shade_once(gbuffer, rig, material, effects):
         return lf.shade(gbuffer, rig, material, effects)

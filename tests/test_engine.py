@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import lightfit as lf
+from lightfit.compiler import jit
 from lightfit.engine import misfit_ratio
 from lightfit.fitting import prepare
 from lightfit.params import Parameterization
@@ -83,11 +84,11 @@ def test_structured_jacobian_equals_single_jvps(sphere, case):
     param = Parameterization.anchored(rig, material, free, problem.length_scale)
     theta = jnp.asarray(np.random.default_rng(1).normal(0.0, 0.05, free.size), problem.observed.dtype)
     robust = "huber" if case == "phong" else None
-    r, jacobian = jax.jit(residuals_and_jacobian, static_argnums=(3,))(theta, problem, param, robust)
+    r, jacobian = jit(residuals_and_jacobian, static_argnums=(3,))(theta, problem, param, robust)
     args = (problem, param, robust, 3.0)
     np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(theta, args)),
                                rtol=1e-4, atol=1e-3)  # whitened: 1e-3 noise standard deviations
-    single = jax.jit(lambda t, e: jax.jvp(lambda q: residuals(q, args), (t,), (e,))[1])
+    single = jit(lambda t, e: jax.jvp(lambda q: residuals(q, args), (t,), (e,))[1])
     for column, name in enumerate(free.names()):
         expected = np.asarray(single(theta, jnp.zeros_like(theta).at[column].set(1.0)))
         scale = np.abs(expected).max() + 1e-30
@@ -246,12 +247,12 @@ def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
                                             template=template, use_start=True, noise=noise)
         return rig.lights[0].intensity[0] + 1e-3 * fitted_material.shininess
 
-    gradient = jax.jit(jax.grad(fitted))(problem.observed)
+    gradient = jit(jax.grad(fitted))(problem.observed)
     rng = np.random.default_rng(12)
     direction = jnp.asarray(rng.normal(0.0, noise.read_sigma,
                                        problem.observed.shape)) * problem.valid[:, None]
     step = 0.5
-    value = jax.jit(fitted)
+    value = jit(fitted)
     central = (value(problem.observed + step * direction)
                - value(problem.observed - step * direction)) / (2 * step)
     analytic = float(jnp.sum(gradient * direction))

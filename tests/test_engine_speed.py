@@ -10,6 +10,7 @@ import optimistix as optx
 import pytest
 from scipy.optimize import least_squares
 
+from lightfit.compiler import jit
 from lightfit.options import FitOptions
 from lightfit.solver import NormalLevenbergMarquardt
 
@@ -36,7 +37,7 @@ def _solve(solver, y0, data, max_steps=100):
         solution = optx.least_squares(_residuals, solver, y0, args=data, max_steps=max_steps, throw=False)
         return solution.value, solution.result, solution.stats["num_steps"]
 
-    return jax.jit(run)(y0, data)
+    return jit(run)(y0, data)
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +97,8 @@ def test_clipped_mean_slope_matches_autodiff(x64):
     stds = np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 41)])
     mean, std = np.meshgrid(np.linspace(-0.3, 1.3, 161), stds)
     mean, std = jnp.asarray(mean.ravel()), jnp.asarray(std.ravel())
-    value, slope = jax.jit(clipped_normal_mean_and_slope)(mean, std)
-    expected, expected_slope = jax.jit(lambda m, s: jax.jvp(lambda x: clipped_normal_mean(x, s), (m,),
+    value, slope = jit(clipped_normal_mean_and_slope)(mean, std)
+    expected, expected_slope = jit(lambda m, s: jax.jvp(lambda x: clipped_normal_mean(x, s), (m,),
                                                             (jnp.ones_like(m),)))(mean, std)
     np.testing.assert_allclose(np.asarray(value), np.asarray(expected), rtol=1e-14, atol=1e-14)
     # (at the kinks, mean exactly 0 without noise or exactly at the top, autodiff splits the tie)

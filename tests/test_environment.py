@@ -10,6 +10,7 @@ import pytest
 
 import lightfit as lf
 from lightfit import sh
+from lightfit.compiler import jit
 
 
 def sphere_quadrature(n_theta: int = 96, n_phi: int = 192) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +189,7 @@ def test_shading_gradients_match_finite_differences(sphere_gbuffer, icosphere, x
                                      if jnp.issubdtype(x.dtype, jnp.floating) else x, sphere_gbuffer)
     weights = jnp.asarray(np.random.default_rng(0).normal(size=(gbuffer.mask.shape[0], 3)))
 
-    @jax.jit
+    @jit
     def loss(coefficients, shininess):
         mat = lf.Material(ka=0.0, kd=0.6, ks=0.3, shininess=shininess)
         return jnp.sum(weights * lf.shade(gbuffer, lf.LightRig(environment=lf.SHLight(coefficients)), mat,

@@ -17,6 +17,7 @@ from data_synth.environments import from_latlong, scaled_environment, sky_latlon
 from data_synth.suite import environment_for
 from lightfit import sh
 from lightfit.capture import CaptureError, read_capture, read_latlong, write_capture, write_image
+from lightfit.compiler import jit
 from lightfit.params import FreeParameters, Parameterization
 from lightfit.problem import residuals, residuals_and_jacobian
 from lightfit.uncertainty import assess
@@ -45,10 +46,10 @@ def test_structured_jacobian_with_environment_equals_single_jvps(icosphere):
     param = Parameterization.anchored(rig, material, free, problem.length_scale)
     param = param.with_column_scale(jnp.asarray(rng.uniform(0.5, 2.0, free.size), problem.observed.dtype))
     theta = jnp.asarray(rng.normal(0.0, 0.05, free.size), problem.observed.dtype)
-    r, jacobian = jax.jit(residuals_and_jacobian)(theta, problem, param)
+    r, jacobian = jit(residuals_and_jacobian)(theta, problem, param)
     args = (problem, param, None, 3.0)
     np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(theta, args)), rtol=1e-4, atol=1e-3)
-    single = jax.jit(lambda t, e: jax.jvp(lambda q: residuals(q, args), (t,), (e,))[1])
+    single = jit(lambda t, e: jax.jvp(lambda q: residuals(q, args), (t,), (e,))[1])
     names = free.names()
     checked = ["lights[0].direction.u", "lights[0].intensity.g", "environment.L[0,0].r",
                "environment.L[1,-1].g", "environment.L[2,0].b", "environment.L[2,2].r", "material.shininess"]

@@ -38,6 +38,7 @@ from hypothesis import strategies as st
 from test_hard_cases import HardCase, build_mesh, directional, finite_leaves, fitted, in_precision, synthesize
 
 import lightfit as lf
+from lightfit.compiler import jit
 from lightfit.numerics import clipped_normal_mean
 from lightfit.result import STATUS_TEXT
 
@@ -128,7 +129,7 @@ def forward_cases(draw, structures=CI_STRUCTURES):
     return surface, rig, material, exposure, structure
 
 
-@functools.partial(jax.jit, static_argnames=("structure",))
+@jit(static_argnames=("structure",))
 def _values_and_gradients(surface, rig, material, exposure, structure: Structure):
     effects = lf.Effects(light_kinds=("directional", "point", "area"), ambient=True, specular=True,
                          specular_model=structure.specular_model)
@@ -239,7 +240,7 @@ def test_rasterize_any_camera_finite(camera):
 # ------------------------------------------------------------------------------------- clipped mean
 
 
-_clipped = jax.jit(jax.vmap(jax.value_and_grad(clipped_normal_mean, argnums=(0, 1))))
+_clipped = jit(jax.vmap(jax.value_and_grad(clipped_normal_mean, argnums=(0, 1))))
 
 
 @settings(max_examples=100)

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
 import reference as ref
 from scipy import ndimage
 
 import lightfit as lf
+from lightfit.compiler import jit
 
-shade = jax.jit(lf.shade, static_argnames="effects")  # eager shading would compile every op separately
+shade = jit(lf.shade, static_argnames="effects")  # eager shading would compile every op separately
 
 
 def band(mask: np.ndarray, pixels: int = 1) -> np.ndarray:

@@ -14,13 +14,13 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import lightfit as lf
 from lightfit.capture import read_capture
+from lightfit.compiler import jit
 from lightfit.init import nonnegative_solve
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -42,7 +42,7 @@ def test_nonnegative_solve_matches_scipy_nnls():
         x_true = rng.normal(size=n)  # about half the true coefficients negative: constraints bind
         b = a @ x_true + 0.1 * rng.normal(size=40)
         designs.setdefault(n, []).append((a, b))
-    solve = jax.jit(nonnegative_solve)
+    solve = jit(nonnegative_solve)
     worst, count = 0.0, 0
     for group in designs.values():
         grams = np.stack([a.T @ a for a, _ in group]).astype(np.float32)

@@ -14,10 +14,11 @@ import reference as ref
 from jax.flatten_util import ravel_pytree
 
 import lightfit as lf
+from lightfit.compiler import jit
 
 # Eager shading would compile every primitive on first use; one jit per (shape, effects) is much cheaper.
-shade = jax.jit(lf.shade, static_argnames="effects")
-shade_surface = jax.jit(lf.shade_surface, static_argnames="effects")
+shade = jit(lf.shade, static_argnames="effects")
+shade_surface = jit(lf.shade_surface, static_argnames="effects")
 
 MATERIAL = dict(ka=(0.3, 0.4, 0.5), kd=(0.7, 0.6, 0.5), ks=(0.4, 0.5, 0.6), shininess=25.0)
 
@@ -189,9 +190,9 @@ def test_sensor_matches_reference(exposure, srgb, assert_close):
 
 def test_srgb_round_trip_and_finite_gradient(assert_close):
     x = jnp.linspace(0.0, 1.0, 1001)
-    round_trip = jax.jit(lambda x: lf.srgb_to_linear(lf.linear_to_srgb(x)))
+    round_trip = jit(lambda x: lf.srgb_to_linear(lf.linear_to_srgb(x)))
     assert_close(round_trip(x), x, rtol=1e-5, atol=1e-6, what="round trip")
-    slope = jax.jit(jax.vmap(jax.grad(lf.linear_to_srgb)))(x)
+    slope = jit(jax.vmap(jax.grad(lf.linear_to_srgb)))(x)
     assert np.all(np.isfinite(np.asarray(slope))) and float(slope[0]) == pytest.approx(12.92)
 
 
@@ -271,7 +272,7 @@ def _weighted_sum(data, rig, material, weights, shade_fn, effects):
 
 
 # A module-level jit with the shading function and the effects static: cases of one structure share a program.
-_loss_gradient = jax.jit(jax.grad(_weighted_sum, argnums=(1, 2)), static_argnames=("shade_fn", "effects"))
+_loss_gradient = jit(jax.grad(_weighted_sum, argnums=(1, 2)), static_argnames=("shade_fn", "effects"))
 
 
 def _gradient_and_central_differences(shade_fn, data, rig, material, effects, step):
@@ -287,7 +288,7 @@ def _gradient_and_central_differences(shade_fn, data, rig, material, effects, st
     perturbed = np.repeat(x0[None], 2 * x0.size, axis=0)
     perturbed[0::2][np.arange(x0.size), np.arange(x0.size)] += steps
     perturbed[1::2][np.arange(x0.size), np.arange(x0.size)] -= steps
-    evaluate = jax.jit(lambda data, points: jax.lax.map(
+    evaluate = jit(lambda data, points: jax.lax.map(
         lambda x: _weighted_sum(data, *unravel(x), weights, shade_fn=shade_fn, effects=effects), points))
     values = np.asarray(evaluate(data, jnp.asarray(perturbed)))
     numeric = (values[0::2] - values[1::2]) / (2 * steps)
@@ -408,7 +409,7 @@ HARD_EFFECTS = {
 }
 
 
-@functools.partial(jax.jit, static_argnames="effects")
+@jit(static_argnames="effects")
 def _radiance_and_gradient(surface, rig, material, effects):
     def total(r, m):
         radiance = lf.shade_surface(surface, r, m, effects)
