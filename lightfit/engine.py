@@ -52,7 +52,7 @@ from lightfit import init as initial
 from lightfit.compiler import jit
 from lightfit.numerics import safe_divide
 from lightfit.options import FitOptions, Thresholds
-from lightfit.params import FreeParameters, Parameterization, natural_units
+from lightfit.params import SOLUTION_INTENSITY_FLOOR, FreeParameters, Parameterization, natural_units
 from lightfit.problem import (
     Problem,
     model_values,
@@ -127,7 +127,8 @@ class EngineOutput(eqx.Module):
     """Every number a `FitResult` needs, for one member (a leading batch axis when batched).
 
     Attributes:
-        rig, material: the solution (re-anchored: directions unit, intensities floored at their anchors).
+        rig, material: the solution (re-anchored: directions unit, intensities floored at
+            `lightfit.params.SOLUTION_INTENSITY_FLOOR`, below what float32 images resolve).
         values, factor: ``(p,)`` natural value per entry and the factor from local to natural units.
         covariance: ``(p, p)`` of the local parameters (scaled by the reduced chi-square without a noise
             model).
@@ -383,8 +384,8 @@ def sandwich_covariance(r: jnp.ndarray, jacobian: jnp.ndarray, options: FitOptio
 def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
                     options: FitOptions):
     """Numbers at a solution (re-anchored there): see `EngineOutput`."""
-    param = Parameterization.anchored(rig, material, free, problem.length_scale)
-    rig, material = param.unpack(param.zeros())  # the anchored (floored, normalized) solution itself
+    param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
+    rig, material = param.unpack(param.zeros())  # the anchored (normalized, floored unseen) solution itself
     r, jacobian = residuals_and_jacobian(param.zeros(), problem, param, options.robust, options.robust_scale)
     ndata = 3 * jnp.sum(problem.valid)
     nfree = jnp.maximum(ndata - free.size, 1)
@@ -398,7 +399,7 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
         chi2 = jnp.sum(plain_r ** 2)
         finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(plain_jacobian))
         covariance, singular_values, unconstrained = sandwich_covariance(plain_r, plain_jacobian, options)
-    values, factor = natural_units(rig, material, free, problem.length_scale)
+    values, factor = natural_units(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     # Each light alone, to switch it off: the image is linear in the lights.
     images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects, index)
               for index, light in enumerate(rig.lights)]

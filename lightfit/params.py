@@ -7,7 +7,8 @@ The parameterization is anchored at a rig and material (``theta = 0`` reproduces
 * point-light position and area-light center: ``p0 + length_scale * offset`` (``length_scale`` = scene
   radius);
 * intensities (per light and ambient, per RGB channel): ``I0 * exp(theta)`` with ``I0`` floored at ``1e-4`` of
-  the rig's largest intensity, so intensities stay positive and ``theta`` is a relative change. Positivity
+  the rig's largest intensity (``1e-9`` when re-anchored at a solution for its numbers: `INTENSITY_FLOOR`,
+  `SOLUTION_INTENSITY_FLOOR`), so intensities stay positive and ``theta`` is a relative change. Positivity
   matters: with a linear map a multi-light fit can trade a negative light against a brighter one and settle in
   a false minimum. The price is that an intensity that is truly zero (a light behind the object) sits at
   ``theta -> -inf``; its column of the Jacobian then vanishes and `lightfit.uncertainty` flags it;
@@ -54,8 +55,15 @@ from lightfit.scene import (
 from lightfit.sh import COEFFICIENT_NAMES
 
 # Intensities are anchored no lower than this fraction of the brightest one of the same units
-# (see `intensity_scales`).
-_INTENSITY_FLOOR = 1e-4
+# (see `intensity_scales`): a start or a solve's anchor, so that every log-intensity's Jacobian column is
+# within the solver's reach (a closed-form start gives exact zeros).
+INTENSITY_FLOOR = 1e-4
+# Re-anchoring at a solution for its numbers (chi-square, covariance, the reported rig) floors far lower:
+# below float32's resolution of the brightest term (~6e-8), so no image can see the floor. At 1e-4 a truly
+# zero ambient term was reported (and its chi-square judged) at 1e-4 of the light, a bias of ~1 sigma per
+# pixel at a read noise of 1e-4 of full scale: a correct fit of such a photo was called inadequate (reduced
+# chi-square 1.72).
+SOLUTION_INTENSITY_FLOOR = 1e-9
 # Shininess anchors keep n0 - 1 at least this large, for the same reason.
 _SHININESS_EXCESS_FLOOR = 1e-3
 
@@ -185,16 +193,18 @@ class Parameterization(eqx.Module):
 
     @classmethod
     def anchored(cls, rig: LightRig, material: Material, free: FreeParameters,
-                 length_scale: float | Array) -> Parameterization:
+                 length_scale: float | Array, intensity_floor: float = INTENSITY_FLOOR) -> Parameterization:
         """Anchor at ``rig``/``material``: normalizes directions and floors intensities (at
-        `intensity_scales`) and ``n - 1`` so that every log-parameter is finite."""
+        `intensity_scales` with ``intensity_floor``: `INTENSITY_FLOOR` for starts and solves,
+        `SOLUTION_INTENSITY_FLOOR` to re-anchor at a solution) and ``n - 1`` so that every log-parameter is
+        finite."""
         if rig.kinds != free.kinds:
             raise InvalidSceneError(f"fit: rig has lights {rig.kinds}, "
                                     f"the free parameters expect {free.kinds}")
         if free.environment is not None and rig.environment_order != free.environment:
             raise InvalidSceneError(f"fit: the free parameters expect an SH environment of order "
                                     f"{free.environment}, the rig has {rig.environment_order}")
-        light_floors, ambient_floor = intensity_scales(rig)
+        light_floors, ambient_floor = intensity_scales(rig, intensity_floor)
         lights = []
         for light, floor in zip(rig.lights, light_floors, strict=True):
             light = eqx.tree_at(lambda li: li.intensity, light, floor)
@@ -273,8 +283,9 @@ def environment_scale_of(environment: SHLight) -> Float[Array, ""]:
     return jnp.maximum(jnp.max(jnp.abs(environment.coefficients)), 1e-6)
 
 
-def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
-    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, 1e-4 * peak)``: the
+def intensity_scales(rig: LightRig, floor: float = INTENSITY_FLOOR
+                     ) -> tuple[tuple[Float[Array, "3"], ...], Float[Array, "3"]]:
+    """Per light and for the ambient term, the ``(3,)`` floored intensity ``max(|I|, floor * peak)``: the
     anchor value, and so the intensity change of a unit step of the log-parameter there.
 
     ``peak`` is the largest intensity *in the same units* (1e-12 if all are zero): ambient and directional
@@ -288,18 +299,19 @@ def intensity_scales(rig: LightRig) -> tuple[tuple[Float[Array, "3"], ...], Floa
     floors = {}
     for unit in sorted({unit for unit, _ in terms}):  # a fixed trace order
         peak = jnp.max(jnp.abs(jnp.stack([intensity for u, intensity in terms if u == unit])))
-        floors[unit] = _INTENSITY_FLOOR * jnp.maximum(peak, 1e-12)
+        floors[unit] = floor * jnp.maximum(peak, 1e-12)
     floored = [jnp.maximum(jnp.abs(intensity), floors[unit]) for unit, intensity in terms]
     return tuple(floored[:-1]), floored[-1]
 
 
-def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale
-                  ) -> tuple[Float[Array, " p"], Float[Array, " p"]]:
+def natural_units(rig: LightRig, material: Material, free: FreeParameters, length_scale,
+                  intensity_floor: float = INTENSITY_FLOOR) -> tuple[Float[Array, " p"], Float[Array, " p"]]:
     """Per ``theta`` entry, for a parameterization anchored at ``rig``/``material``: the natural value (tilts
     0, since the direction is reported as a vector; intensities linear RGB; positions world units; ``n``;
     scales 1) and the factor from local units to natural units (degrees per radian for tilts,
     `intensity_scales` for intensities, the value for the log-scales, ``length_scale`` for positions,
-    ``n - 1`` for shininess). Jit-able (the engine computes them on the device)."""
+    ``n - 1`` for shininess; ``intensity_floor`` as the anchor's). Jit-able (the engine computes them on the
+    device)."""
     dtype = material.kd.dtype
     values: list = []
     scale: list = []
@@ -309,7 +321,7 @@ def natural_units(rig: LightRig, material: Material, free: FreeParameters, lengt
                                        jnp.shape(jnp.asarray(factor, dtype))).reshape(-1))
         scale.append(jnp.asarray(factor, dtype).reshape(-1))
 
-    light_scales, ambient_scale = intensity_scales(rig)
+    light_scales, ambient_scale = intensity_scales(rig, intensity_floor)
     for index, light in enumerate(rig.lights):
         if isinstance(light, DirectionalLight):
             add(jnp.zeros(2, dtype), jnp.full(2, np.degrees(1.0), dtype))

@@ -23,7 +23,7 @@ import numpy as np
 from lightfit.compiler import jit
 from lightfit.engine import NoiseParameters, assess_solution, covariance_from_jacobian
 from lightfit.geometry import angle_between_deg
-from lightfit.params import FreeParameters, Parameterization, natural_units
+from lightfit.params import SOLUTION_INTENSITY_FLOOR, FreeParameters, Parameterization, natural_units
 from lightfit.problem import Problem, residuals_and_jacobian
 from lightfit.result import FitResult, status_text
 from lightfit.scene import DirectionalLight, LightRig, Material, PointLight
@@ -353,14 +353,14 @@ class CramerRaoBound:
 
 @jit(static_argnames=("free", "srgb"))
 def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, noise_values, srgb):
-    param = Parameterization.anchored(rig, material, free, problem.length_scale)
+    param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     rig, material = param.unpack(param.zeros())
     if noise_values is not None:
         noise = NoiseParameters(*noise_values, srgb=srgb)
         problem = problem.with_weights(noise.weights_at(problem, rig, material))
     _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
     covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
-    _, factor = natural_units(rig, material, free, problem.length_scale)
+    _, factor = natural_units(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     return covariance, factor
 
 

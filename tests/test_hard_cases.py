@@ -42,6 +42,7 @@ import trimesh
 import lightfit as lf
 from data_synth.noise import apply_noise
 from data_synth.rigs import direction_at, unit
+from lightfit.compiler import jit
 from lightfit.fitting import prepare
 from lightfit.result import STATUS_TEXT
 from lightfit.uncertainty import assess
@@ -57,6 +58,7 @@ STATUSES = set(STATUS_TEXT.values()) | {"non-finite values met"}
 
 READ = lf.NoiseModel(gain=0.0, read_sigma=0.005, bit_depth=32, srgb=False)  # Gaussian read noise, floats
 QUANTIZED = lf.NoiseModel(gain=0.0, read_sigma=0.0, bit_depth=8, srgb=False)  # 8-bit rounding, nothing else
+PRECISE = lf.NoiseModel(gain=0.0, read_sigma=1e-4, bit_depth=32, srgb=False)  # 1e-4 read noise, floats
 CAMERA_8BIT = lf.NoiseModel(gain=2.5e-4, read_sigma=0.005, bit_depth=8, srgb=True)  # shot + read, sRGB 8-bit
 
 # Flag patterns (lightfit.uncertainty words them).
@@ -137,6 +139,9 @@ CASES = [
     HardCase("saturated_30pct", (directional(30.0, 20.0),), peak=None, clip_fraction=0.3, noise=CAMERA_8BIT,
              allow=(NO_SHININESS,)),
     HardCase("quantized_8bit_only", (directional(30.0, 20.0),), noise=QUANTIZED),
+    # No ambient light and read noise of 1e-4 of full scale: a floor on the reported intensities must stay
+    # below what such a photo resolves (it did not: "inadequate", reduced chi-square 1.72).
+    HardCase("no_ambient_read_noise_1e-4", (directional(30.0, 20.0),), ambient=0.0, noise=PRECISE),
     HardCase("low_resolution_32px", (directional(30.0, 20.0),), size=32),
     HardCase("two_lights_1deg_apart", (directional(30.0, 20.0, 1.0), directional(31.0, 20.0, 0.8)),
              expect=(COINCIDE,), allow=(UNDETECTED,)),
@@ -265,7 +270,7 @@ def in_precision(dtype):
 # -------------------------------------------------------------------------------------------- checks
 
 
-@functools.partial(jax.jit, static_argnames=("effects",))
+@jit(static_argnames=("effects",))
 def _image_and_gradients(gbuffer, rig, material, sensor, effects):
     def total(rig, material):
         return jnp.sum(lf.render_gbuffer(gbuffer, rig, material, sensor, effects))
