@@ -4,8 +4,9 @@ them (a drop-in for ``jax.jit``, used by every jitted function of the package).
 Why options at all: on XLA's CPU backend a fit is compile-bound. The engine program of a 64² one-light fit
 takes ~20 s of XLA compilation on a 2-core CPU and ~0.1 s per run, and every new static structure (light
 kinds, effects, free parameters, options, precision, pixel bucket) compiles its own. XLA:CPU's MLIR fusion
-emitters spend much of that time generating and optimizing kernel IR; its classic (LLVM IR) emitters,
-``xla_cpu_use_fusion_emitters=False``, compile the same program in ~40% less time with runs as fast
+emitters spend much of that time generating and optimizing kernel IR, on two threads; its classic (LLVM IR)
+emitters, ``xla_cpu_use_fusion_emitters=False``, compile the same program in less than half the CPU time
+(38.3 -> 17.6 s on one core; 20-22 -> 14-17 s wall on two idle cores) with runs as fast
 (`benchmarks/results/suite_time_cpu.md`, session 7). The option is a CPU codegen choice: other backends
 ignore it.
 
