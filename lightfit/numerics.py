@@ -8,6 +8,7 @@ away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.special import erf, ndtr
 from jaxtyping import Array, ArrayLike, Float
@@ -99,43 +100,31 @@ def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Arr
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-# `small_spd_solve` unrolls Cholesky up to this size; larger systems go to jnp.linalg.solve.
-SMALL_SOLVE_MAX = 8
-
-
 def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "... n"]
                     ) -> Float[Array, "... n"]:
-    """``matrix^-1 rhs`` for symmetric positive-definite ``matrix``, batched over leading axes.
+    """``matrix^-1 rhs`` for symmetric positive-definite ``matrix`` (small ``n``), batched over leading axes.
 
-    For ``n <= SMALL_SOLVE_MAX`` an unrolled Cholesky factorization and two triangular substitutions, as
-    elementwise array operations over the batch: the search solves millions of 3x3-6x6 systems, one per
-    (candidate, partial rig, channel), and ``jnp.linalg.solve`` runs LAPACK's LU once per matrix on the
-    CPU. A pivot that is not positive (a matrix that is not positive definite within rounding) is floored
-    at the smallest normal number, so the result stays finite; callers add a ridge. Larger ``n``:
-    ``jnp.linalg.solve``.
+    Gauss-Jordan elimination without pivoting (none is needed for a positive-definite matrix) as elementwise
+    array operations over the whole batch, one loop iteration per pivot: the search solves millions of 3x3-6x6
+    systems, one per (candidate, partial rig, channel), and ``jnp.linalg.solve`` runs LAPACK's LU once per
+    matrix on the CPU. A loop rather than unrolled code keeps the compiled program small. A pivot that is
+    not positive (a matrix that is not positive definite within rounding) is floored at the smallest
+    normal number, so the result stays finite where the matrix is zero; callers add a ridge.
     """
     matrix, rhs = jnp.asarray(matrix), jnp.asarray(rhs)
     n = matrix.shape[-1]
-    if n > SMALL_SOLVE_MAX:
-        return jnp.linalg.solve(matrix, rhs[..., None])[..., 0]
     tiny = jnp.finfo(matrix.dtype).tiny
-    lower: dict[tuple[int, int], Array] = {}
-    for j in range(n):
-        pivot = matrix[..., j, j] - sum((lower[j, k] ** 2 for k in range(j)), jnp.zeros((), matrix.dtype))
-        lower[j, j] = jnp.sqrt(jnp.maximum(pivot, tiny))
-        for i in range(j + 1, n):
-            off = matrix[..., i, j] - sum((lower[i, k] * lower[j, k] for k in range(j)),
-                                          jnp.zeros((), matrix.dtype))
-            lower[i, j] = off / lower[j, j]
-    forward: list[Array] = []
-    for i in range(n):  # L y = rhs
-        forward.append((rhs[..., i] - sum((lower[i, k] * forward[k] for k in range(i)),
-                                          jnp.zeros((), matrix.dtype))) / lower[i, i])
-    solution: list[Array] = [jnp.zeros(())] * n
-    for i in reversed(range(n)):  # L^T x = y
-        solution[i] = (forward[i] - sum((lower[k, i] * solution[k] for k in range(i + 1, n)),
-                                        jnp.zeros((), matrix.dtype))) / lower[i, i]
-    return jnp.stack(solution, axis=-1)
+    augmented = jnp.concatenate([matrix, rhs[..., None]], axis=-1)  # (..., n, n + 1)
+
+    def eliminate(k, augmented):
+        row = jax.lax.dynamic_index_in_dim(augmented, k, axis=-2, keepdims=False)  # (..., n + 1)
+        pivot = jnp.maximum(jax.lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=False), tiny)
+        row = row / pivot[..., None]
+        column = jax.lax.dynamic_index_in_dim(augmented, k, axis=-1, keepdims=False)  # (..., n)
+        augmented = augmented - column[..., :, None] * row[..., None, :]
+        return jax.lax.dynamic_update_index_in_dim(augmented, row, k, axis=-2)
+
+    return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n]
 
 
 _INV_SQRT_2PI = 0.3989422804014327

@@ -182,7 +182,7 @@ def test_dot_rejects_other_than_three_vectors():
         dot(jnp.ones((4, 2)), jnp.ones((4, 2)))
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 5, numerics.SMALL_SOLVE_MAX, numerics.SMALL_SOLVE_MAX + 3])
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 11])
 def test_small_spd_solve_matches_a_float64_solve(n):
     """Batched SPD systems as the search builds them (an equilibrated Gram matrix plus a 1e-6 ridge,
     conditions up to ~1e6), float32: the solution's error against NumPy's float64 solve is within what the
