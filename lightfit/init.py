@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lightfit.numerics import dot, positive_part, safe_normalize
+from lightfit.numerics import dot, positive_part, safe_normalize, small_spd_solve
 from lightfit.problem import Problem
 from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight, SHLight
 from lightfit.shading import environment_basis, shade_ambient, shade_light
@@ -151,12 +151,12 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray, signed: np.ndarray | 
     leading axes of ``gram (..., n, n)`` and ``rhs (..., n)``, for small ``n`` (the intensities of a few
     lights, the ambient term, an environment's coefficients).
 
-    Active-set removal (solve on the active columns, drop those that came out negative; ``n`` rounds),
-    then `_NNLS_SWEEPS` sweeps of exact coordinate descent, which put back a column removal dropped wrongly
-    (within 1% of SciPy's NNLS cost on random designs, tested). Columns are equilibrated first (a
-    light 100 radii away at unit intensity gives a column ~1e4 times smaller than the ambient one; in
-    float32 the raw normal equations, condition ~1e8, returned garbage), and a zero column (a light that
-    reaches no pixel) keeps scale 1 and is driven to 0 by a small ridge.
+    Active-set removal (solve on the active columns with `lightfit.numerics.small_spd_solve`, drop those
+    that came out negative; ``n`` rounds), then `_NNLS_SWEEPS` sweeps of exact coordinate descent, which
+    put back a column removal dropped wrongly (within 1% of SciPy's NNLS cost on random designs, tested).
+    Columns are equilibrated first (a light 100 radii away at unit intensity gives a column ~1e4 times
+    smaller than the ambient one; in float32 the raw normal equations, condition ~1e8, returned garbage),
+    and a zero column (a light that reaches no pixel) keeps scale 1 and is driven to 0 by a small ridge.
     """
     n = gram.shape[-1]
     signed = np.zeros(n, bool) if signed is None else np.asarray(signed, bool)
@@ -170,7 +170,7 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray, signed: np.ndarray | 
     for _ in range(n):
         a = active.astype(gram.dtype)
         system = unit * a[..., :, None] * a[..., None, :] + eye * (1.0 - a)[..., None, :] + 1e-6 * eye
-        x = jnp.where(active, jnp.linalg.solve(system, (b * a)[..., None])[..., 0], 0.0)
+        x = jnp.where(active, small_spd_solve(system, b * a), 0.0)
         active = active & ((x > 0) | signed)
     # Removal alone can drop a column the optimum needs (seen: 7% above the optimum on random designs);
     # exact coordinate-descent sweeps from there put it back.

@@ -8,6 +8,7 @@ away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.special import erf, ndtr
 from jaxtyping import Array, ArrayLike, Float
@@ -97,6 +98,33 @@ def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Arr
     if a.shape[-1:] != (3,) or b.shape[-1:] != (3,):
         raise ValueError(f"dot: expected 3-vectors on the last axis, got shapes {a.shape} and {b.shape}")
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "... n"]
+                    ) -> Float[Array, "... n"]:
+    """``matrix^-1 rhs`` for symmetric positive-definite ``matrix`` (small ``n``), batched over leading axes.
+
+    Gauss-Jordan elimination without pivoting (none is needed for a positive-definite matrix) as elementwise
+    array operations over the whole batch, one loop iteration per pivot: the search solves millions of 3x3-6x6
+    systems, one per (candidate, partial rig, channel), and ``jnp.linalg.solve`` runs LAPACK's LU once per
+    matrix on the CPU. A loop rather than unrolled code keeps the compiled program small. A pivot that is
+    not positive (a matrix that is not positive definite within rounding) is floored at the smallest
+    normal number, so the result stays finite where the matrix is zero; callers add a ridge.
+    """
+    matrix, rhs = jnp.asarray(matrix), jnp.asarray(rhs)
+    n = matrix.shape[-1]
+    tiny = jnp.finfo(matrix.dtype).tiny
+    augmented = jnp.concatenate([matrix, rhs[..., None]], axis=-1)  # (..., n, n + 1)
+
+    def eliminate(k, augmented):
+        row = jax.lax.dynamic_index_in_dim(augmented, k, axis=-2, keepdims=False)  # (..., n + 1)
+        pivot = jnp.maximum(jax.lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=False), tiny)
+        row = row / pivot[..., None]
+        column = jax.lax.dynamic_index_in_dim(augmented, k, axis=-1, keepdims=False)  # (..., n)
+        augmented = augmented - column[..., :, None] * row[..., None, :]
+        return jax.lax.dynamic_update_index_in_dim(augmented, row, k, axis=-2)
+
+    return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n]
 
 
 _INV_SQRT_2PI = 0.3989422804014327

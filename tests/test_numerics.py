@@ -10,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import lightfit as lf
+from lightfit import numerics
 from lightfit.compiler import jit
 from lightfit.numerics import clamp01, dot, positive_part, safe_divide, safe_normalize
 
@@ -179,3 +180,30 @@ def test_dot_jacobian_is_right_under_jit(pixels):
 def test_dot_rejects_other_than_three_vectors():
     with pytest.raises(ValueError, match="3-vectors"):
         dot(jnp.ones((4, 2)), jnp.ones((4, 2)))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 11])
+def test_small_spd_solve_matches_a_float64_solve(n):
+    """Batched SPD systems as the search builds them (an equilibrated Gram matrix plus a 1e-6 ridge,
+    conditions up to ~1e6), float32: the solution's error against NumPy's float64 solve is within what the
+    condition number allows (cond * 1e-6 relative, float32's epsilon being 1.2e-7), under jit."""
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(64, 40, n)) + np.where(rng.uniform(size=(64, 1, 1)) < 0.5, 2.0, 0.0)
+    a[:8, :, -1] = a[:8, :, 0] * (1 + 1e-4 * rng.normal(size=(8, 40)))  # nearly collinear columns
+    gram = np.einsum("bpi,bpj->bij", a, a)
+    scale = np.sqrt(np.diagonal(gram, axis1=1, axis2=2))
+    unit = gram / (scale[:, :, None] * scale[:, None, :]) + 1e-6 * np.eye(n)
+    rhs = rng.normal(size=(64, n))
+    solved = np.asarray(jit(numerics.small_spd_solve)(jnp.asarray(unit, jnp.float32),
+                                                      jnp.asarray(rhs, jnp.float32)), np.float64)
+    exact = np.linalg.solve(unit, rhs[..., None])[..., 0]
+    cond = np.linalg.cond(unit)
+    error = np.linalg.norm(solved - exact, axis=-1) / np.linalg.norm(exact, axis=-1)
+    assert np.all(np.isfinite(solved))
+    assert np.all(error <= np.maximum(cond, 10.0) * 1e-6), float(np.max(error / cond))
+
+
+def test_small_spd_solve_stays_finite_on_a_singular_matrix():
+    """A zero matrix (a light that reaches no pixel, before the caller's ridge) gives finite numbers."""
+    x = numerics.small_spd_solve(jnp.zeros((2, 3, 3)), jnp.ones((2, 3)))
+    assert np.all(np.isfinite(np.asarray(x)))
