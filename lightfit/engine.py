@@ -80,19 +80,20 @@ NULL_LOADING = 0.5
 
 
 class NoiseParameters(eqx.Module):
-    """A `NoiseModel` as arrays (so captures with different noise levels share a program); ``srgb`` static."""
+    """A `NoiseModel` as arrays, the encoding included (so captures with different noise levels, sRGB or
+    linear, share a program)."""
 
     gain: Float[Array, ""]
     read_sigma: Float[Array, ""]
     quantization_step: Float[Array, ""]
-    srgb: bool = eqx.field(static=True, default=True)
+    srgb: Bool[Array, ""]
 
     @classmethod
     def of(cls, noise: NoiseModel | None, dtype) -> NoiseParameters:
         if noise is None:
-            return cls(*(jnp.zeros((), dtype) for _ in range(3)), srgb=True)
+            return cls(*(jnp.zeros((), dtype) for _ in range(3)), jnp.asarray(True))
         return cls(jnp.asarray(noise.gain, dtype), jnp.asarray(noise.read_sigma, dtype),
-                   jnp.asarray(noise.quantization_step, dtype), srgb=noise.srgb)
+                   jnp.asarray(noise.quantization_step, dtype), jnp.asarray(bool(noise.srgb)))
 
     def weights(self, linear: jnp.ndarray) -> jnp.ndarray:
         """Inverse standard deviations at noiseless linear values."""
@@ -521,8 +522,19 @@ def fit_member(member: EngineInput, free: FreeParameters, options: FitOptions,
 def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
               thresholds: Thresholds) -> tuple[EngineOutput, Array]:
     """`fit_member` and the weights its final solve used."""
-    problem = member.problem
     rigs, materials, start_costs = select_starts(member, free, options)
+    weights, param, theta, status, steps, solved = solve_from_starts(member, rigs, materials, start_costs,
+                                                                     free, options, thresholds)
+    return assess_fit(member, weights, param, theta, status, steps, solved, start_costs, free, options,
+                      thresholds), weights
+
+
+def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, start_costs: Array,
+                      free: FreeParameters, options: FitOptions, thresholds: Thresholds):
+    """The search's solves and the re-weighting (module docstring, steps 2-3) from `select_starts`' ranked
+    starts: the final weights, the solution's parameterization and ``theta``, its status index, the solver
+    steps over every solve and the number of starts solved."""
+    problem = member.problem
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
 
@@ -575,6 +587,16 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
                 steps + taken, solved + searching)
 
     _, _, weights, param, theta, _, _, status, steps, solved = jax.lax.while_loop(cond, body, carry)
+    return weights, param, theta, status, steps, solved
+
+
+def assess_fit(member: EngineInput, weights: Array, param: Parameterization, theta: Array, status: Array,
+               steps: Array, solved: Array, start_costs: Array, free: FreeParameters, options: FitOptions,
+               thresholds: Thresholds) -> EngineOutput:
+    """The `EngineOutput` of the solution ``param``/``theta`` fitted with ``weights`` (module docstring,
+    step 4)."""
+    problem = member.problem
+    dtype = problem.observed.dtype
     final = problem.with_weights(weights)
     rig, material = param.unpack(theta)
     numbers = assess_solution(final, free, rig, material, options)
@@ -584,7 +606,7 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
     else:
         history, length = jnp.full(1, jnp.nan, dtype), jnp.array(0)
     return EngineOutput(**numbers, status=status, steps=steps, starts=solved, start_costs=start_costs,
-                        history=history, history_length=length, theta=theta, param=param), weights
+                        history=history, history_length=length, theta=theta, param=param)
 
 
 def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:

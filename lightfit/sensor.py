@@ -115,15 +115,17 @@ class NoiseModel:
                                 self.quantization_step, self.srgb, np)
 
     @staticmethod
-    def variance_of(linear, gain, read_sigma, quantization_step, srgb: bool, xp=jnp):
+    def variance_of(linear, gain, read_sigma, quantization_step, srgb, xp=jnp):
         """`linear_variance` with the calibration as values (arrays under ``jit``: one compiled fit serves
-        captures with different noise levels); ``xp`` is ``jax.numpy`` or ``numpy``."""
+        captures with different noise levels and encodings); ``srgb`` a bool or a bool array (then both
+        slopes are evaluated and one selected); ``xp`` is ``jax.numpy`` or ``numpy``."""
         linear = xp.clip(linear, 0.0, 1.0)
         variance = gain * linear + read_sigma ** 2
-        if srgb:
-            slope = srgb_decode_slope(linear_to_srgb_np(linear) if xp is np else linear_to_srgb(linear), xp)
-        else:
+        if isinstance(srgb, (bool, np.bool_)) and not srgb:
             slope = 1.0
+        else:
+            slope = srgb_decode_slope(linear_to_srgb_np(linear) if xp is np else linear_to_srgb(linear), xp)
+            slope = slope if isinstance(srgb, (bool, np.bool_)) else xp.where(srgb, slope, 1.0)
         return variance + (quantization_step ** 2 / 12.0) * slope ** 2
 
 

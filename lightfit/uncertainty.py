@@ -351,12 +351,12 @@ class CramerRaoBound:
     direction_std_deg: tuple[float | None, ...]
 
 
-@jit(static_argnames=("free", "srgb"))
+@jit(static_argnames=("free",))
 def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, noise_values, srgb):
     param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     rig, material = param.unpack(param.zeros())
     if noise_values is not None:
-        noise = NoiseParameters(*noise_values, srgb=srgb)
+        noise = NoiseParameters(*noise_values, srgb)
         problem = problem.with_weights(noise.weights_at(problem, rig, material))
     _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
     covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
@@ -372,7 +372,7 @@ def cramer_rao_bound(problem: Problem, free: FreeParameters, rig: LightRig, mate
     noise_values = None if noise is None else tuple(jnp.asarray(x, dtype) for x in
                                                     (noise.gain, noise.read_sigma, noise.quantization_step))
     covariance, factor = jax.device_get(_bound(problem, free, rig, material, noise_values,
-                                               True if noise is None else noise.srgb))
+                                               jnp.asarray(True if noise is None else bool(noise.srgb))))
     covariance = np.asarray(covariance, np.float64)
     std = np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * np.abs(np.asarray(factor, np.float64))
     names = free.names()

@@ -1,7 +1,7 @@
 """The fit engine: its structured Jacobian, compile reuse, gradients through a fit, the search policy and the
 defects the one-engine design fixed (each of which failed on the code before it).
 
-Photos: spheres under one directional light + ambient (Phong n = 32 unless a test says otherwise), 48^2-64^2,
+Photos: spheres under one directional light + ambient (Phong n = 32 unless a test says otherwise), 40^2-64^2,
 float, Gaussian read noise of 1% of the peak with the noise model known, unless a test says otherwise.
 """
 
@@ -34,7 +34,7 @@ jax.monitoring.register_event_duration_secs_listener(
     if event == "/jax/core/compile/backend_compile_duration" else None)
 
 
-def camera(size=48, eye=(0.0, 0.0, 3.0)):
+def camera(size=40, eye=(0.0, 0.0, 3.0)):
     return lf.Camera.look_at(eye, width=size, height=size, fov_y_degrees=45)
 
 
@@ -118,10 +118,12 @@ def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
     """An easy capture stops after the best-scored start (its fit is adequate), and gives the same answer as
     solving every start of the search would (the forced search: ``search_misfit`` tiny). The acceptance
     levels are inputs of the engine program, not its key: the forced search and a fit with an acceptance
-    level the data fail (``accept_chi2`` 0.5: inadequate, not a success) compile no engine program."""
-    observation, noise = photograph(sphere, PHONG, TRUTH, camera(48), seed=5)
+    level the data fail (``accept_chi2`` 0.5: inadequate, not a success) compile no engine program. Nor does
+    the noise model's encoding: the same float photo with an sRGB noise model (no quantization step, so the
+    same weights) reuses the program and gives the same chi-square."""
+    observation, noise = photograph(sphere, PHONG, TRUTH, camera(), seed=5)
 
-    def fit(options):
+    def fit(options, noise=noise):
         before = len(_COMPILES)
         result = lf.fit_observations(sphere, PHONG, [observation], kinds=("directional",), noise=noise,
                                      options=options)
@@ -130,6 +132,9 @@ def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
     quick, _ = fit(lf.FitOptions())
     full, compiled_full = fit(lf.FitOptions(search_misfit=1e-6))
     strict, compiled_strict = fit(lf.FitOptions(accept_chi2=0.5))
+    encoded, compiled_encoded = fit(lf.FitOptions(), dataclasses.replace(noise, srgb=True))
+    assert encoded.success and encoded.chi2 == pytest.approx(quick.chi2, rel=1e-5)
+    assert compiled_encoded == [], compiled_encoded
     assert quick.success and full.success
     assert quick.starts == 1 and full.starts == 2 * lf.FitOptions().n_starts  # with the reserve
     assert quick.chi2 == pytest.approx(full.chi2, rel=1e-4)
@@ -142,10 +147,11 @@ def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
 
 def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
     """A second capture with another number of object pixels in the same pixel bucket (a slightly larger
-    object, 48^2: 1304 and 1396 pixels, both in the 1536 bucket) reuses every compiled program of the whole
+    object, 40^2: 912 and 968 pixels, both in the 1024 bucket) reuses every compiled program of the whole
     fit (rasterize, build, engine, result), and so does a repeated fit with the convergence history recorded.
-    (48^2, the size of this module's other fits, so the engine programs are shared with them.)"""
-    cam = camera(48)
+    (40^2, the size of this module's other fits and in the smallest bucket, so the engine programs are
+    shared with them and with other modules' fits.)"""
+    cam = camera()
     small = lf.Mesh.from_arrays(np.asarray(sphere.vertices), np.asarray(sphere.faces),
                                 vertex_normals=np.asarray(sphere.vertex_normals))
     large = lf.Mesh.from_arrays(1.03 * np.asarray(sphere.vertices), np.asarray(sphere.faces),
@@ -164,7 +170,7 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
             fits.append((options.record_history, mesh is large, len(_COMPILES) - before, result))
     assert all(result.success for *_, result in fits)
     counts = [f[2] for f in fits]
-    # The default program may come compiled from this module's earlier 48^2 fits; the history program is
+    # The default program may come compiled from this module's earlier 40^2 fits; the history program is
     # new here (compiled at fits[3]: the counter counts), and neither compiles again for the other captures.
     assert counts[3] > 0 and counts[1:3] == [0, 0] and counts[4:] == [0, 0], counts
     assert fits[4][3].history is not None and len(fits[4][3].history) >= 2
@@ -174,7 +180,7 @@ def test_history_is_the_final_solve(sphere):
     """The recorded history is the solve that produced the answer: it ends at the result's cost, and with shot
     noise (re-weighting) it is the re-weighted solve, which starts at the first solution (the old replay
     started from the closed-form start on the re-weighted problem)."""
-    cam = camera(48)
+    cam = camera()
     clean = np.asarray(lf.render(lf.Scene(sphere, PHONG, rig=TRUTH), cam))
     rng = np.random.default_rng(9)
     gain, read = 2e-4, 2e-3
@@ -196,7 +202,7 @@ def test_fixed_zero_ambient_without_a_guess(sphere):
     (the old candidates were scored against an ambient of 1.0 and the fit ended 90 deg off, 'converged')."""
     matte = lf.Material(ka=1.0, kd=0.7, ks=0.0)
     rig = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.0))
-    observation, noise = photograph(sphere, matte, rig, camera(48), seed=10)
+    observation, noise = photograph(sphere, matte, rig, camera(), seed=10)
     result = lf.fit_observations(sphere, matte, [observation], kinds=("directional",), noise=noise,
                                  ambient=False)
     assert result.success, result.status
@@ -229,14 +235,14 @@ def test_every_path_keeps_the_capture_light_templates(tmp_path):
 def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
     """``jax.grad`` of a fitted intensity (and shininess) with respect to the observations, through the
     implicit function theorem at the optimum (`lightfit.solve_rig`), equals a central difference of whole
-    fits along a random perturbation of the photo (48^2, float64, tight tolerances). Before, the solver's
+    fits along a random perturbation of the photo (40^2, float64, tight tolerances). Before, the solver's
     custom JVP dropped the problem's tangents and the gradient was silently zero."""
     mesh = lf.Mesh.from_arrays(np.asarray(sphere.vertices, np.float64), np.asarray(sphere.faces),
                                vertex_normals=np.asarray(sphere.vertex_normals, np.float64))
     material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.3, shininess=32.0)
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))],
                         lf.AmbientLight((0.05, 0.06, 0.07)))
-    observation, noise = photograph(mesh, material, truth, camera(48), seed=11)
+    observation, noise = photograph(mesh, material, truth, camera(), seed=11)
     effects, free, _ = prepare(mesh, material, kinds=("directional",))
     problem, _ = lf.build_problem(mesh, material, [observation], effects, lf.Sensor(), noise)
     template = lf.fitting.template_rig(free.kinds, initial_rig=truth)
@@ -247,14 +253,16 @@ def test_gradient_through_a_fit_matches_central_differences(sphere, x64):
                                             template=template, use_start=True, noise=noise)
         return rig.lights[0].intensity[0] + 1e-3 * fitted_material.shininess
 
-    gradient = jit(jax.grad(fitted))(problem.observed)
+    # One compiled program (a whole float64 fit and its implicit derivative) serves the gradient and both
+    # fits of the central difference.
+    value_and_gradient = jit(jax.value_and_grad(fitted))
+    _, gradient = value_and_gradient(problem.observed)
     rng = np.random.default_rng(12)
     direction = jnp.asarray(rng.normal(0.0, noise.read_sigma,
                                        problem.observed.shape)) * problem.valid[:, None]
     step = 0.5
-    value = jit(fitted)
-    central = (value(problem.observed + step * direction)
-               - value(problem.observed - step * direction)) / (2 * step)
+    central = (value_and_gradient(problem.observed + step * direction)[0]
+               - value_and_gradient(problem.observed - step * direction)[0]) / (2 * step)
     analytic = float(jnp.sum(gradient * direction))
     assert abs(float(central)) > 1e-6  # the perturbation moves the fit: the comparison is not 0 == 0
     assert analytic == pytest.approx(float(central), rel=2e-3)
