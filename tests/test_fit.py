@@ -62,33 +62,41 @@ DIRECTION = unit([0.45, 0.55, 0.8])
 
 
 def test_single_directional_light_recovered_from_default_init(sphere):
-    """1 directional + ambient + Phong (n = 32), 64^2, sigma = 1% of peak: direction error < 0.2 deg (the
-    reported standard error is 0.05 deg: a 4-sigma bound), intensities < 1% relative, n < 3% relative,
-    starting from the closed-form initialization. (64^2 shares its compiled program with this module's other
-    one-view 64^2 fits; at 128^2 the standard error is 0.023 deg.)"""
+    """1 directional + ambient + Phong (n = 32), 40^2 (~900 object pixels), sigma = 1% of peak, starting from
+    the closed-form initialization with n far off: the reported standard errors are those of this resolution
+    (direction < 0.1 deg, intensities < 0.4%, n < 1.5%; at 128^2 the direction's is 0.023 deg) and every
+    estimate is within 4 of them of the truth. (40^2 is in the smallest pixel bucket: the compiled program
+    is shared with this module's other one-view fits and with other modules'.)"""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, (0.9, 0.8, 0.7))],
                         lf.AmbientLight((0.05, 0.06, 0.07)))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(64)], 0.01)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.01)
     start_material = lf.Material(ka=1.0, kd=PHONG.kd, ks=0.3, shininess=10.0)  # n starts far from the truth
     result = lf.fit_observations(sphere, start_material, observations, kinds=("directional",), noise=noise)
     assert result.success, result.status
     light = result.rig.lights[0]
-    assert angle_deg(light.direction, DIRECTION) < 0.2
-    assert result.direction_std_deg[0] < 0.06  # the bound above is ~4 standard errors
-    np.testing.assert_allclose(np.asarray(light.intensity), [0.9, 0.8, 0.7], rtol=0.01)
-    np.testing.assert_allclose(np.asarray(result.rig.ambient.intensity), [0.05, 0.06, 0.07], rtol=0.05)
-    assert abs(float(result.material.shininess) / 32.0 - 1.0) < 0.03
+    std = dict(zip(result.names, result.std, strict=True))
+    assert result.direction_std_deg[0] < 0.1
+    assert angle_deg(light.direction, DIRECTION) < 4 * result.direction_std_deg[0]
+    for name, fitted, true in (("lights[0].intensity", light.intensity, (0.9, 0.8, 0.7)),
+                               ("ambient.intensity", result.rig.ambient.intensity, (0.05, 0.06, 0.07))):
+        for channel, value, expected in zip("rgb", np.asarray(fitted), true, strict=True):
+            error = std[f"{name}.{channel}"]
+            assert abs(value - expected) < 4 * error, (name, channel, value, error)
+    relative = [std[f"lights[0].intensity.{c}"] / t for c, t in zip("rgb", (0.9, 0.8, 0.7), strict=True)]
+    assert max(relative) < 0.004
+    n = float(result.material.shininess)
+    assert std["material.shininess"] < 0.015 * 32.0 and abs(n - 32.0) < 4 * std["material.shininess"]
     assert 0.9 < result.reduced_chi2 < 1.1
     assert result.flags == ()
 
 
 def test_directional_plus_point_light(sphere):
-    """Directional + point light + ambient, 128^2, sigma = 0.5% of peak, two views: direction < 1 deg,
+    """Directional + point light + ambient, 64^2, sigma = 0.5% of peak, two views: direction < 1 deg,
     point position < 5% of its distance, intensities < 5%."""
     point_position = np.array([-1.6, 1.2, 1.8])
     truth = lf.LightRig([lf.DirectionalLight(unit([0.7, 0.2, 0.7]), 0.6),
                          lf.PointLight(point_position, 4.0)], lf.AmbientLight(0.03))
-    cams = [camera(128, (0.0, 0.0, 3.0)), camera(128, (-1.5, 0.5, 2.6))]
+    cams = [camera(64, (0.0, 0.0, 3.0)), camera(64, (-1.5, 0.5, 2.6))]
     observations, noise = photograph(sphere, PHONG, truth, cams, 0.005, seed=1)
     result = lf.fit_observations(sphere, PHONG, observations, kinds=("directional", "point"), noise=noise,
                                  options=FitOptions(n_starts=6))
@@ -101,12 +109,12 @@ def test_directional_plus_point_light(sphere):
 
 
 def test_area_light(sphere):
-    """Area light (0.8 x 0.8, 4x4 samples) + ambient, 96^2, sigma = 0.5% of peak, size and normal known from
+    """Area light (0.8 x 0.8, 4x4 samples) + ambient, 40^2, sigma = 0.5% of peak, size and normal known from
     the initial guess: center within 0.1 scene radii, radiance within 5%."""
     normal = unit([-1.0, -1.0, -1.0])
     true_light = lf.AreaLight(center=(1.5, 1.5, 1.5), normal=normal, size=(0.8, 0.8), intensity=6.0)
     truth = lf.LightRig([true_light], lf.AmbientLight(0.04))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(96)], 0.005, seed=2)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.005, seed=2)
     guess = lf.LightRig([lf.AreaLight(center=(1.2, 1.8, 1.2), normal=normal, size=(0.8, 0.8), intensity=3.0)],
                         lf.AmbientLight(0.02))
     result = lf.fit_observations(sphere, PHONG, observations, initial_rig=guess, noise=noise)
@@ -117,10 +125,10 @@ def test_area_light(sphere):
 
 
 def test_multi_view_beats_single_view(sphere):
-    """The same light seen from 3 views (64^2, sigma = 2% of peak) is better determined than from one: the
+    """The same light seen from 3 views (40^2, sigma = 2% of peak) is better determined than from one: the
     reported direction and shininess standard errors shrink."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    cams = [camera(64, (0.0, 0.0, 3.0)), camera(64, (2.1, 0.3, 2.1)), camera(64, (-2.1, 0.6, 2.0))]
+    cams = [camera(40, (0.0, 0.0, 3.0)), camera(40, (2.1, 0.3, 2.1)), camera(40, (-2.1, 0.6, 2.0))]
     observations, noise = photograph(sphere, PHONG, truth, cams, 0.02, seed=3)
     single = lf.fit_observations(sphere, PHONG, observations[:1], kinds=("directional",), noise=noise)
     multi = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise)
@@ -132,11 +140,11 @@ def test_multi_view_beats_single_view(sphere):
 
 
 def test_diffuse_only_scene_holds_shininess(sphere):
-    """ks = 0 (diffuse only), 64^2, sigma = 1% of peak: shininess is reported as not identifiable and held,
+    """ks = 0 (diffuse only), 40^2, sigma = 1% of peak: shininess is reported as not identifiable and held,
     no NaN anywhere, and the light is still recovered."""
     matte = lf.Material(ka=1.0, kd=0.7, ks=0.0, shininess=20.0)
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.9)], lf.AmbientLight(0.05))
-    observations, noise = photograph(sphere, matte, truth, [camera(64)], 0.01, seed=4)
+    observations, noise = photograph(sphere, matte, truth, [camera(40)], 0.01, seed=4)
     result = lf.fit_observations(sphere, matte, observations, kinds=("directional",), noise=noise)
     assert result.success
     assert "material.shininess" not in result.names
@@ -170,10 +178,10 @@ def test_diffuse_only_solve_from_ten_degrees_off_reaches_the_truth(sphere):
 
 @pytest.mark.parametrize("solver", ["bfgs"])  # gn and dogleg: tests/slow/test_solvers_all.py
 def test_solvers_reach_the_lm_solution(sphere, solver):
-    """Every solver reaches LM's optimum (64^2, sigma = 1% of peak) from the same start. CI checks BFGS, the
+    """Every solver reaches LM's optimum (40^2, sigma = 1% of peak) from the same start. CI checks BFGS, the
     solver least like LM (no linear system); Dogleg runs in CI in tests/test_repeatability.py."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(64)], 0.01, seed=5)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.01, seed=5)
     reference = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise)
     other = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise,
                                 options=FitOptions(solver=solver, max_steps=400 if solver == "bfgs" else 100))
@@ -185,11 +193,11 @@ def test_solvers_reach_the_lm_solution(sphere, solver):
 
 def test_robust_loss_resists_unmodelled_shadow(sphere):
     """A dark band (an unmodelled cast shadow over 6% of the object) biases least squares; Huber reduces the
-    direction error (64^2, sigma = 1% of peak)."""
+    direction error (40^2, sigma = 1% of peak)."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(64)], 0.01, seed=6)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.01, seed=6)
     photo = observations[0].pixels.copy()
-    photo[24:28, 20:44] *= 0.2
+    photo[15:18, 12:28] *= 0.2
     shadowed = [lf.Observation(observations[0].camera, photo)]
     plain = lf.fit_observations(sphere, PHONG, shadowed, kinds=("directional",), noise=noise)
     robust = lf.fit_observations(sphere, PHONG, shadowed, kinds=("directional",), noise=noise,
@@ -201,10 +209,11 @@ def test_robust_loss_resists_unmodelled_shadow(sphere):
 
 
 def test_srgb_8bit_with_shot_noise(sphere):
-    """An 8-bit sRGB photo with shot + read noise (gain 2e-4, read 2e-3 of full scale), 96^2, compared in the
-    linear domain with per-pixel variances: direction < 0.2 deg, reduced chi-square near 1."""
+    """An 8-bit sRGB photo with shot + read noise (gain 2e-4, read 2e-3 of full scale), 40^2, compared in the
+    linear domain with per-pixel variances: direction within 4 reported standard errors (< 0.1 deg),
+    reduced chi-square near 1."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    cam = camera(96)
+    cam = camera(40)
     clean = np.asarray(lf.render(lf.Scene(sphere, PHONG, rig=truth), cam))
     rng = np.random.default_rng(7)
     gain, read = 2e-4, 2e-3
@@ -214,14 +223,15 @@ def test_srgb_8bit_with_shot_noise(sphere):
     result = lf.fit_observations(sphere, PHONG, [lf.Observation(cam, encoded.astype(np.float32))],
                                  kinds=("directional",), noise=noise, sensor=lf.Sensor(srgb=True))
     assert result.success
-    assert angle_deg(result.rig.lights[0].direction, DIRECTION) < 0.2
+    assert result.direction_std_deg[0] < 0.1
+    assert angle_deg(result.rig.lights[0].direction, DIRECTION) < 4 * result.direction_std_deg[0]
     assert 0.8 < result.reduced_chi2 < 1.25
 
 
 def test_report_and_json(sphere):
     """The text report names every parameter; the JSON is valid, finite and round-trips the rig."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    observations, noise = photograph(sphere, PHONG, truth, [camera(48)], 0.01, seed=8)
+    observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.01, seed=8)
     result = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise)
     text = lf.fit_report(result, truth=truth)
     for heading in ("[[Fit Statistics]]", "[[Lights]]", "reduced chi-square", "direction error"):

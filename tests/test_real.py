@@ -260,9 +260,10 @@ def test_diligent_ball_imports(tmp_path):
 def test_default_edge_band_removes_the_bias_of_mixed_silhouette_pixels(icosphere):
     """A pixel-filtered photo (4 x 4 supersampled, box filter): the silhouette pixels mix object and black
     background. Measured: with them 1.97 deg off and reduced chi-square 9.1; with the default 1-px band out
-    0.10 deg and 1.03 (measured at 64 px, 0.5% noise; this test runs at 48 px)."""
+    0.10 deg and 1.03 (measured at 64 px, 0.5% noise; this test runs at 40 px, in the smallest pixel bucket
+    with and without the band, so both fits share one compiled program)."""
     mesh = icosphere(subdivisions=4)
-    size, ss = 48, 4
+    size, ss = 40, 4
     material = lf.Material(ka=1.0, kd=0.7, ks=0.0)
     true = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
     rig = lf.LightRig([lf.DirectionalLight(true, 0.9)], lf.AmbientLight(0.05))
@@ -286,9 +287,9 @@ def test_default_edge_band_removes_the_bias_of_mixed_silhouette_pixels(icosphere
 
 
 def test_normal_map_capture_fits_through_the_engine(tmp_path):
-    # the structure and pixel bucket of the test above (directional + ambient, 1025-1280 pixels): no new
+    # the structure and pixel bucket of the test above (directional + ambient, at most 1024 pixels): no new
     # compilation of the engine's program
-    camera = ortho_camera(48, scale=19.5)
+    camera = ortho_camera(40, scale=17.5)
     normals, mask = sphere_normal_map(camera)
     true = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     effects = lf.Effects(light_kinds=("directional",), ambient=True)
