@@ -91,15 +91,16 @@ def test_single_directional_light_recovered_from_default_init(sphere):
 
 
 def test_directional_plus_point_light(sphere):
-    """Directional + point light + ambient, 64^2, sigma = 0.5% of peak, two views: direction < 1 deg,
-    point position < 5% of its distance, intensities < 5%."""
+    """Directional + point light + ambient, two views of 24^2 (~650 object pixels: the smallest pixel bucket,
+    whose directional + point program the search tests share), sigma = 0.5% of peak, default search:
+    direction < 1 deg, point position < 5% of its distance, intensities < 5% (reported standard errors:
+    0.1 deg, 0.003 scene units, 0.2% and 0.5%)."""
     point_position = np.array([-1.6, 1.2, 1.8])
     truth = lf.LightRig([lf.DirectionalLight(unit([0.7, 0.2, 0.7]), 0.6),
                          lf.PointLight(point_position, 4.0)], lf.AmbientLight(0.03))
-    cams = [camera(64, (0.0, 0.0, 3.0)), camera(64, (-1.5, 0.5, 2.6))]
+    cams = [camera(24, (0.0, 0.0, 3.0)), camera(24, (-1.5, 0.5, 2.6))]
     observations, noise = photograph(sphere, PHONG, truth, cams, 0.005, seed=1)
-    result = lf.fit_observations(sphere, PHONG, observations, kinds=("directional", "point"), noise=noise,
-                                 options=FitOptions(n_starts=6))
+    result = lf.fit_observations(sphere, PHONG, observations, kinds=("directional", "point"), noise=noise)
     assert result.success, result.status
     directional, point = result.rig.lights
     assert angle_deg(directional.direction, truth.lights[0].direction) < 1.0
@@ -125,10 +126,11 @@ def test_area_light(sphere):
 
 
 def test_multi_view_beats_single_view(sphere):
-    """The same light seen from 3 views (40^2, sigma = 2% of peak) is better determined than from one: the
-    reported direction and shininess standard errors shrink."""
+    """The same light seen from 3 views (24^2 each, sigma = 2% of peak; one view or three fill the smallest
+    pixel bucket) is better determined than from one: the reported direction and shininess standard errors
+    shrink."""
     truth = lf.LightRig([lf.DirectionalLight(DIRECTION, 0.8)], lf.AmbientLight(0.05))
-    cams = [camera(40, (0.0, 0.0, 3.0)), camera(40, (2.1, 0.3, 2.1)), camera(40, (-2.1, 0.6, 2.0))]
+    cams = [camera(24, (0.0, 0.0, 3.0)), camera(24, (2.1, 0.3, 2.1)), camera(24, (-2.1, 0.6, 2.0))]
     observations, noise = photograph(sphere, PHONG, truth, cams, 0.02, seed=3)
     single = lf.fit_observations(sphere, PHONG, observations[:1], kinds=("directional",), noise=noise)
     multi = lf.fit_observations(sphere, PHONG, observations, kinds=("directional",), noise=noise)
