@@ -612,7 +612,8 @@ def test_readme_first_command_recovers_the_truth(readme_command):
 
     The bundled example was written by data_synth: a Phong sphere (ks 0.3, n 32), one directional light and
     ambient, 96 x 96 px, sRGB 8-bit, read noise sigma 0.005 of full scale plus shot noise (gain 2.5e-4). The
-    fit must find the direction within 1 degree and the intensities within 3 %, and write both pictures.
+    fit must find the direction within 1 degree, the intensities within 3 % and the shininess within 4 of its
+    reported standard errors (32.14 +- 0.26 when written), and write both pictures.
     """
     process, out = readme_command
     stdout, stderr = process.communicate(timeout=300)
@@ -629,6 +630,9 @@ def test_readme_first_command_recovers_the_truth(readme_command):
     true = truth.rig.lights[0]
     assert lightfit.angle_between_deg(fitted["direction"], true.direction) < 1.0
     np.testing.assert_allclose(fitted["intensity"], np.asarray(true.intensity, np.float64), rtol=0.03)
+    shininess, shininess_std = result["material"]["shininess"], result["material"]["shininess_std"]
+    assert "shininess" in result["material"]["fitted"] and 0 < shininess_std < 1.0
+    assert abs(shininess - float(truth.material.shininess)) < 4 * shininess_std, (shininess, shininess_std)
     assert "vs truth: direction error" in (folder / "report.txt").read_text()
 
 

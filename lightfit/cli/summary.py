@@ -60,7 +60,7 @@ def summary_rows(outcomes: Sequence[Outcome]) -> list[tuple[str, str, str, str, 
     return rows
 
 
-SUMMARY_HEADER = ("capture", "status", "direction ± σ / position", "intensity (r, g, b)", "n", "time")
+SUMMARY_HEADER = ("capture", "status", "direction ± σ / position", "intensity (r, g, b)", "residuals", "time")
 
 
 def print_summary(outcomes: Sequence[Outcome], console: Console) -> None:
