@@ -214,21 +214,21 @@ def test_fixed_zero_ambient_without_a_guess(sphere):
 
 
 def test_every_path_keeps_the_capture_light_templates(tmp_path):
-    """An area light given in scene.json by its kind and a 2x2 sample grid only (no initial guess) is fitted
-    with that grid by `fit`, `fit(per_image=True)` and `fit_captures` (the batch paths used 4x4)."""
+    """An area light given in scene.json by its kind and a 3x3 sample grid only (no initial guess) is fitted
+    with that grid by `fit`, `fit(per_image=True)` and `fit_captures` (the batch paths used the default
+    4x4). (3x3 and the default options: the program of tests/test_hard_cases.py's area light.)"""
     from data_synth.suite import get_spec, write_spec
     from lightfit.capture import LightSpec, read_capture
 
     folder = tmp_path / "capture"
     write_spec(get_spec("easy_sphere").replace(size=32), folder)
     capture = dataclasses.replace(read_capture(folder),
-                                  rig_spec=(LightSpec("area", None, samples_per_side=2),))
-    options = lf.FitOptions(n_candidates=8, max_steps=20)
-    single = lf.fit(capture, options=options)
-    per_image = lf.fit(capture, options=options, per_image=True)
-    (batched,) = lf.fit_captures([capture], options=options)
+                                  rig_spec=(LightSpec("area", None, samples_per_side=3),))
+    single = lf.fit(capture)
+    per_image = lf.fit(capture, per_image=True)
+    (batched,) = lf.fit_captures([capture])
     for result in (single, per_image[0], batched):
-        assert result.rig.lights[0].samples_per_side == 2
+        assert result.rig.lights[0].samples_per_side == 3
     assert batched.chi2 == pytest.approx(single.chi2, rel=1e-5)
 
 

@@ -110,14 +110,16 @@ def test_directional_plus_point_light(sphere):
 
 
 def test_area_light(sphere):
-    """Area light (0.8 x 0.8, 4x4 samples) + ambient, 40^2, sigma = 0.5% of peak, size and normal known from
-    the initial guess: center within 0.1 scene radii, radiance within 5%."""
+    """Area light (0.8 x 0.8, 3x3 samples: the hard cases' grid, so the compiled program is shared) + ambient,
+    40^2, sigma = 0.5% of peak, size and normal known from the initial guess: center within 0.1 scene radii,
+    radiance within 5%."""
     normal = unit([-1.0, -1.0, -1.0])
-    true_light = lf.AreaLight(center=(1.5, 1.5, 1.5), normal=normal, size=(0.8, 0.8), intensity=6.0)
+    true_light = lf.AreaLight(center=(1.5, 1.5, 1.5), normal=normal, size=(0.8, 0.8), intensity=6.0,
+                              samples_per_side=3)
     truth = lf.LightRig([true_light], lf.AmbientLight(0.04))
     observations, noise = photograph(sphere, PHONG, truth, [camera(40)], 0.005, seed=2)
-    guess = lf.LightRig([lf.AreaLight(center=(1.2, 1.8, 1.2), normal=normal, size=(0.8, 0.8), intensity=3.0)],
-                        lf.AmbientLight(0.02))
+    guess = lf.LightRig([lf.AreaLight(center=(1.2, 1.8, 1.2), normal=normal, size=(0.8, 0.8), intensity=3.0,
+                                      samples_per_side=3)], lf.AmbientLight(0.02))
     result = lf.fit_observations(sphere, PHONG, observations, initial_rig=guess, noise=noise)
     assert result.success, result.status
     fitted = result.rig.lights[0]

@@ -60,7 +60,11 @@ def test_same_fit_twenty_times_is_bit_identical(solver, linear_solver):
 def check_bit_identical(solver: str, linear_solver: str) -> None:
     """``RUNS`` fits with one solver and linear solver: bit-identical values, errors, status and steps."""
     problem, free, start = problem_and_start()
-    options = lf.FitOptions(solver=solver, linear_solver=linear_solver, n_starts=1)
+    # The default solver with the default search is the program every fit of this structure (one directional
+    # light, ambient and shininess held) compiles, e.g. tests/test_engine.py's; the others need one start.
+    default = (solver, linear_solver) == (lf.FitOptions.solver, lf.FitOptions.linear_solver)
+    options = lf.FitOptions(solver=solver, linear_solver=linear_solver, n_starts=lf.FitOptions.n_starts
+                            if default else 1)
     results = [fit_problem(problem, free, options=options, initial_rig=start, noise=NOISE)
                for _ in range(RUNS)]
     first = results[0]
