@@ -16,9 +16,13 @@ Most of the suite's time is XLA compilation: tracing, lowering and compiling one
 structure (image size bucket, light kinds and counts, effects, solver options, dtype), tens of seconds each
 for a whole fit on a 2-core CPU, while running one takes milliseconds. So:
 
-* reuse structures: fit the same scene structure (mesh, pixel bucket, light kinds, options) in the tests of a
-  module, build problems once in a module-scoped fixture, and vary *values* (directions, intensities, noise
-  seeds), not shapes; sizes 32-64 px in one pixel bucket (`lightfit.problem.pixel_bucket`) share programs;
+* reuse structures: fit the same scene structure (pixel bucket, light kinds and their static attributes such
+  as an area light's sample grid, free parameters, options) in the tests of a module, build problems once in
+  a module-scoped fixture, and vary *values* (directions, intensities, noise levels and encodings, seeds),
+  not shapes. Most of the suite's fits are in the smallest pixel bucket (`lightfit.problem.pixel_bucket`: at
+  most 1024 pixels, e.g. a unit sphere at 40^2 seen from 3 units with a 45 deg field of view, or three views
+  of 24^2), so a new fit there with the default options usually loads its program from the persistent cache
+  instead of compiling it; a claim about precision is then stated in reported standard errors;
 * a new `FitOptions` field value, dtype, light count or `Effects` is a new program: parametrize over the
   values a claim needs, not over every combination (the full sweep goes to tests/slow, marked ``slow``,
   with a CI-tier sibling that checks the same property on fewer cases);
