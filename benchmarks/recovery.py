@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -143,6 +144,19 @@ def _matching(fitted, truth, center) -> tuple[int, ...]:
     return best
 
 
+def _with_shadows(problem, mesh, rig):
+    """``problem`` with every light's cast-shadow visibility for ``rig`` (host step) when its effects trace
+    shadows; unchanged otherwise (shading a shadowed problem without visibility is an error)."""
+    if not problem.effects.shadows:
+        return problem
+    import equinox as eqx
+
+    from lightfit.shadows import with_visibility
+
+    gbuffer = with_visibility(problem.gbuffer, mesh, rig, vertices=problem.effects.shading == "vertex")
+    return eqx.tree_at(lambda p: p.gbuffer, problem, gbuffer)
+
+
 def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool = False) -> dict:
     """Render, fit and score one case; returns one CSV row. ``fit_s`` is the first fit (compilation
     included); with ``steady`` the same fit is run again and timed as ``steady_fit_s`` (compiled)."""
@@ -151,7 +165,7 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     import lightfit as lf
     from data_synth.suite import build
     from lightfit.engine import NoiseParameters
-    from lightfit.fitting import prepare
+    from lightfit.fitting import fit_shadowed, prepare
     from lightfit.numerics import chi2_quantile_999
     from lightfit.uncertainty import assess
 
@@ -169,21 +183,24 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     effects, free, held = prepare(synth.mesh, material, kinds=kinds, fit_shininess=case.specular)
     problem, _ = lf.build_problem(synth.mesh, material, observations, effects, synth.sensor, synth.noise)
     templates = tuple(_template(light) for light in truth_rig.lights)
-    result = lf.fit_problem(problem, free, options=options, noise=synth.noise, templates=templates,
-                            held=held)
+    # A non-convex scene traces cast shadows: its fit recomputes the visibility round by round.
+    solve = functools.partial(fit_shadowed, synth.mesh) if problem.effects.shadows else lf.fit_problem
+    result = solve(problem, free, options=options, noise=synth.noise, templates=templates, held=held)
     fit_s = time.perf_counter() - start
     steady_fit_s = math.nan
     if steady:
         again = time.perf_counter()
-        lf.fit_problem(problem, free, options=options, noise=synth.noise, templates=templates, held=held)
+        solve(problem, free, options=options, noise=synth.noise, templates=templates, held=held)
         steady_fit_s = time.perf_counter() - again
-    # Both chi-squares with the weights of the noise model at the true image.
-    weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(problem, truth_rig,
+    # Both chi-squares with the weights of the noise model at the true image; with cast shadows (non-convex
+    # scenes) each rig is shaded with its own lights' visibility, as the fit shades its solution.
+    truth_problem = _with_shadows(problem, synth.mesh, truth_rig)
+    weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(truth_problem, truth_rig,
                                                                                   truth_material)
-    at_truth = problem.with_weights(weights)
     quiet = dict(options=options, status_index=0, steps=0, starts=0, start_time=time.perf_counter())
-    chi2_true = assess(at_truth, free, truth_rig, truth_material, **quiet).chi2
-    chi2_fit = assess(at_truth, free, result.rig, result.material, **quiet).chi2
+    chi2_true = assess(truth_problem.with_weights(weights), free, truth_rig, truth_material, **quiet).chi2
+    chi2_fit = assess(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free, result.rig,
+                      result.material, **quiet).chi2
     p = len(result.names)
     threshold = float(chi2_quantile_999(p))
     global_basin = bool(chi2_fit - chi2_true <= threshold)

@@ -166,7 +166,17 @@ def template_rig(kinds, *, initial_rig: LightRig | None = None, templates: tuple
 
 def engine_input(problem: Problem, free: FreeParameters, *, initial_rig: LightRig | None = None,
                  templates: tuple | None = None, noise: NoiseModel | None = None) -> EngineInput:
-    """One member's engine input."""
+    """One member's engine input.
+
+    Raises:
+        InvalidSceneError: the problem traces cast shadows but its surface carries no visibility (the
+            visibility depends on the lights: `fit_shadowed` computes it round by round).
+    """
+    if problem.effects.shadows and problem.gbuffer.surface.visibility is None:
+        raise InvalidSceneError("fit: the problem traces cast shadows (a non-convex mesh or several objects) "
+                                "but carries no visibility; fit it with lightfit.fitting.fit_shadowed(mesh, "
+                                "problem, ...) (lf.fit and lf.fit_observations do), or build it with "
+                                "shadows off")
     rig = template_rig(free.kinds, initial_rig=initial_rig, templates=templates, environment=free.environment)
     dtype = problem.observed.dtype
     rig = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype,

@@ -54,3 +54,20 @@ def test_shadowed_fit_recovers_the_light_within_its_standard_error():
     stds = np.array([s for name, s in zip(result.names, result.std, strict=True)
                      if name.startswith("lights[0].intensity")])
     assert np.all(np.abs(intensity - truth) < 4.0 * stds), (intensity, truth, stds)
+
+
+def test_a_shadowed_problem_without_visibility_is_a_clear_error():
+    """`fit_problem` on a built problem that traces cast shadows but has no visibility (it depends on the
+    lights, which only `fit_shadowed` recomputes) raises a clear error naming the way to fit it, before
+    anything is compiled (the recovery benchmark fell into this, with an error from deep in the shader)."""
+    import pytest
+
+    from lightfit.fitting import prepare
+
+    synth, observations = shadowed_capture()
+    effects, free, _ = prepare(synth.mesh, synth.material, kinds=("directional",), fit_shininess=False)
+    assert effects.shadows
+    problem, _ = lf.build_problem(synth.mesh, synth.material, observations, effects, synth.sensor,
+                                  synth.noise)
+    with pytest.raises(lf.InvalidSceneError, match="fit_shadowed"):
+        lf.fit_problem(problem, free, noise=synth.noise)
