@@ -121,11 +121,13 @@ class NoiseModel:
         slopes are evaluated and one selected); ``xp`` is ``jax.numpy`` or ``numpy``."""
         linear = xp.clip(linear, 0.0, 1.0)
         variance = gain * linear + read_sigma ** 2
-        if isinstance(srgb, (bool, np.bool_)) and not srgb:
+        known = isinstance(srgb, (bool, np.bool_))  # a Python/NumPy bool, not a (traced) array
+        if known and not srgb:
             slope = 1.0
         else:
             slope = srgb_decode_slope(linear_to_srgb_np(linear) if xp is np else linear_to_srgb(linear), xp)
-            slope = slope if isinstance(srgb, (bool, np.bool_)) else xp.where(srgb, slope, 1.0)
+            if not known:
+                slope = xp.where(srgb, slope, 1.0)
         return variance + (quantization_step ** 2 / 12.0) * slope ** 2
 
 

@@ -352,11 +352,11 @@ class CramerRaoBound:
 
 
 @jit(static_argnames=("free",))
-def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material, noise_values, srgb):
+def _bound(problem: Problem, free: FreeParameters, rig: LightRig, material: Material,
+           noise: NoiseParameters | None):
     param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     rig, material = param.unpack(param.zeros())
-    if noise_values is not None:
-        noise = NoiseParameters(*noise_values, srgb)
+    if noise is not None:
         problem = problem.with_weights(noise.weights_at(problem, rig, material))
     _, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
     covariance, _, _ = covariance_from_jacobian(jacobian, 1.0)
@@ -369,10 +369,8 @@ def cramer_rao_bound(problem: Problem, free: FreeParameters, rig: LightRig, mate
     """The bound for the true ``rig``/``material``: inverse Fisher information ``(J^T J)^-1`` with residuals
     whitened by ``noise`` evaluated at the true model (or by the problem's weights when ``noise`` is None)."""
     dtype = problem.observed.dtype
-    noise_values = None if noise is None else tuple(jnp.asarray(x, dtype) for x in
-                                                    (noise.gain, noise.read_sigma, noise.quantization_step))
-    covariance, factor = jax.device_get(_bound(problem, free, rig, material, noise_values,
-                                               jnp.asarray(True if noise is None else bool(noise.srgb))))
+    parameters = None if noise is None else NoiseParameters.of(noise, dtype)
+    covariance, factor = jax.device_get(_bound(problem, free, rig, material, parameters))
     covariance = np.asarray(covariance, np.float64)
     std = np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * np.abs(np.asarray(factor, np.float64))
     names = free.names()
