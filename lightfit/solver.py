@@ -1,5 +1,5 @@
-"""`NormalLevenbergMarquardt`: Levenberg–Marquardt on the small normal equations (``FitOptions(linear_solver=
-"structured")``; not the default yet, see `lightfit.options`).
+"""`NormalLevenbergMarquardt`: Levenberg–Marquardt on the small normal equations, the engine's default solver
+(``FitOptions(solver="lm")``, ``linear_solver="structured"``; see `lightfit.options`).
 
 An optimistix solver (an `optimistix.AbstractLeastSquaresSolver`, run by `optimistix.least_squares`) written
 for this problem's shape: millions of residuals, a handful of parameters. Each iteration
@@ -15,7 +15,10 @@ for this problem's shape: millions of residuals, a handful of parameters. Each i
    large sums; for steps below `SMALL_STEP` it is the trapezoid rule ``-(g + g') . delta / 2`` on the
    gradients at both ends (exact for a quadratic cost): in float32 the rounding of the residuals of a large
    image makes any cost change below ~1e-3 (chi-square units) noise, which would take or reject the last
-   steps of a solve by chance;
+   steps of a solve by chance. The trapezoid rule is used only while the direct change is within that
+   rounding (`ROUNDING_BOUND`): a small scaled step can still leap into a flat region (a log-intensity whose
+   column was ~0 at the start, every pixel then saturated), where the gradients at both ends predict a fall
+   and the cost rose by five orders of magnitude (the dim 8-bit hard case ``dark_peak_1pct``);
 3. solves ``(H + lambda I) delta = -g`` by Cholesky for the next step (``p x p``: microseconds).
 
 It stops, successfully, when the next step is below ``atol + rtol * |y|`` in the RMS norm of scaled
@@ -51,6 +54,9 @@ MAX_DAMPING = 1e20
 ACCEPT_RATIO = 1e-4
 # Steps up to this size (RMS of scaled parameters: ~0.1 standard errors) are judged by the trapezoid rule.
 SMALL_STEP = 0.1
+# ... and only while the direct change is below this many float epsilons of the cost (its rounding in a sum
+# of many residuals, each rounded relative to a model value up to ~1e3 times the residual).
+ROUNDING_BOUND = 1e4
 
 
 class _State(eqx.Module):
@@ -142,7 +148,12 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # change below ~1e-3: the last steps of a solve would be taken or rejected by chance.
         actual = 0.5 * jnp.sum((state.residual - r) * (state.residual + r))
         trapezoid = -0.5 * jnp.dot(state.gradient + gradient, delta)
-        actual = jnp.where(self.norm(delta) <= SMALL_STEP, trapezoid, actual)
+        # The trapezoid rule only where the direct change is within the cost's rounding: a small scaled step
+        # into a flat region (every pixel saturated, a column that was ~0 at the start) can raise the cost by
+        # orders of magnitude while the gradients at both ends still predict a fall.
+        rounding = ROUNDING_BOUND * jnp.finfo(r.dtype).eps * (jnp.sum(state.residual ** 2) + jnp.sum(r ** 2))
+        small = (self.norm(delta) <= SMALL_STEP) & (jnp.abs(actual) <= rounding)
+        actual = jnp.where(small, trapezoid, actual)
         ratio = actual / jnp.where(predicted > 0, predicted, jnp.inf)
         accept = finite & jnp.isfinite(actual) & (ratio > ACCEPT_RATIO)
         damping = jnp.where(accept, state.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),

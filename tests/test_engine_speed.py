@@ -3,6 +3,7 @@ that it is a well-behaved optimistix solver (the engine tests cover it on real f
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,3 +108,24 @@ def test_clipped_mean_slope_matches_autodiff(x64):
                                atol=1e-12)
     inside = (np.asarray(std) > 0) & (np.asarray(mean) >= 0) & (np.asarray(mean) < 1.0)
     assert np.all(np.asarray(slope) >= 0) and np.all(np.asarray(slope)[inside] > 0)
+
+
+def test_a_small_step_onto_a_flat_plateau_that_raises_the_cost_is_rejected(x64):
+    """The trapezoid rule (the cost's change from the gradients at both ends, for small steps) must not
+    accept a step whose direct change is far beyond rounding: here a step of 0.06 leaves a slope for a flat
+    plateau 10^6 times higher, where the gradient is zero, so the trapezoid rule alone predicts a fall (the
+    dim 8-bit hard case ``dark_peak_1pct`` ran to ``max_steps`` at reduced chi-square 3.8e4 that way)."""
+
+    def fn(y, args):  # a slope down to a cliff at 0.05, then a flat plateau of residual 1000
+        r = jnp.where(y > 0.05, 1000.0 + 0.0 * y, 1.0 - y)
+        return r, None
+
+    solver = NormalLevenbergMarquardt(rtol=1e-8, atol=1e-8)
+    y0 = jnp.zeros(1)
+    f_struct = jax.ShapeDtypeStruct((1,), y0.dtype)
+    state = solver.init(fn, y0, None, {}, f_struct, None, frozenset())
+    state = eqx.tree_at(lambda s: s.step, state, jnp.array([0.06]))  # a small step across the cliff
+    y, new_state, _ = solver.step(fn, y0, None, {}, state, frozenset())
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(y0))  # rejected: the point stays
+    assert float(new_state.damping) > float(state.damping)
+    np.testing.assert_array_equal(np.asarray(new_state.residual), np.asarray(state.residual))
