@@ -7,16 +7,18 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    scored exactly with closed-form intensities on an even subset of at most ~4096 pixels
    (`scoring_subset`); a user's initial rig, when given, is always the first start. The ``n_starts`` best
    are kept.
-2. **Search.** The best start is solved (optimistix least squares, Jacobi-scaled, structured Jacobian:
-   `lightfit.problem.residuals_and_jacobian`). Further starts are solved, one at a time, only while the best
-   solution so far is not adequate: its *misfit ratio* is above ``FitOptions.search_misfit`` (by default
-   three standard deviations of a reduced chi-square above 1); with several lights every start is solved (an
-   adequate fit can be one of several equally good splits of the light between them). With a noise
-   model the misfit ratio is the reduced chi-square; without one it is the residual variance over a noise
-   variance estimated from differences of neighbouring pixels (raster-order neighbours of the same view),
-   which is ~1 for a model that explains the photo up to noise and grows with any smooth misfit such as a
-   light in the wrong place. An easy capture therefore costs one solve, and a vmapped batch does not wait for
-   the slowest of four starts. (`misfit_ratio` is the one place this decision is made.)
+2. **Search.** The best start is solved (optimistix least squares; by default
+   `lightfit.solver.NormalLevenbergMarquardt` on the normal equations of the structured Jacobian,
+   `lightfit.problem.residuals_and_jacobian`, Jacobi-scaled). Further starts are solved, one at a time,
+   only while the best solution so far is not adequate: its *misfit ratio* is above
+   ``FitOptions.search_misfit`` (by default three standard deviations of a reduced chi-square above 1);
+   with several lights every start is solved (an adequate fit can be one of several equally good splits of
+   the light between them). With a noise model the misfit ratio is the reduced chi-square; without one it
+   is the residual variance over a noise variance estimated from differences of neighbouring pixels
+   (raster-order neighbours of the same view), which is ~1 for a model that explains the photo up to noise
+   and grows with any smooth misfit such as a light in the wrong place. An easy capture therefore costs one
+   solve, and a vmapped batch does not wait for the slowest of four starts. (`misfit_ratio` is the one
+   place this decision is made.)
 3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
    solved again from itself (the same compiled solve).
 4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
@@ -622,8 +624,7 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
     return _fit_program(members, thresholds, free, options.program_key())
 
 
-@jit(static_argnames=("free", "options"))
-def _fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
+def _fit_members(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
                  options: FitOptions) -> EngineOutput:
     if jax.tree_util.tree_leaves(members)[0].shape[0] == 1:
         member = jax.tree_util.tree_map(lambda x: x[0], members)
@@ -631,13 +632,46 @@ def _fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParamet
     return jax.vmap(lambda member: fit_member(member, free, options, thresholds))(members)
 
 
+@jit(static_argnames=("free", "options"))
+def _fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
+                 options: FitOptions) -> EngineOutput:
+    return _fit_members(members, thresholds, free, options)
+
+
+@jit(static_argnames=("free", "options", "mesh"))
+def _sharded_fit_program(members: EngineInput, thresholds: Thresholds, free: FreeParameters,
+                     options: FitOptions, mesh: jax.sharding.Mesh) -> EngineOutput:
+    """`_fit_members` on each device's slice of the batch: one SPMD program (compiled once for every
+    device), no communication (each device runs its own loops; ``check_vma`` off, as nothing is reduced
+    across devices)."""
+    batch = jax.sharding.PartitionSpec(mesh.axis_names[0])
+    replicated = jax.sharding.PartitionSpec()
+    return jax.shard_map(lambda m, t: _fit_members(m, t, free, options), mesh=mesh,
+                         in_specs=(batch, replicated), out_specs=batch, check_vma=False)(members, thresholds)
+
+
+def shards_in_one_program(options: FitOptions) -> bool:
+    """Whether a batch over several devices runs as one SPMD program (`_sharded_fit_program`): with the
+    default solver (`NormalLevenbergMarquardt`). lineax's operators inside optimistix's other solvers fail
+    their structure checks under ``shard_map``; those batches run one program per device."""
+    return options.solver == "lm" and options.linear_solver == "structured"
+
+
 def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:
     """`fit_program` with the batch (leading axis a multiple of the device count) split evenly over
-    ``devices``: each device fits its own slice, dispatched asynchronously, with no communication between
-    devices (members are independent). (A single program sharded over the devices put a cross-device
-    predicate into every loop iteration, and XLA's CPU backend deadlocked on it with forced host devices.)"""
+    ``devices``: each device fits its own slice with no communication between devices (members are
+    independent). With the default solver that is one program compiled once (`shards_in_one_program`);
+    otherwise one program per device, dispatched asynchronously. (A single program with the batch axis
+    sharded by jit's partitioner put a cross-device predicate into every loop iteration, and XLA's CPU
+    backend deadlocked on it with forced host devices; ``shard_map`` keeps every loop local.)"""
     if len(devices) == 1:
         return fit_program(members, free, options)
+    if shards_in_one_program(options):
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        thresholds = Thresholds.of(options, members.problem.observed.dtype)
+        return _sharded_fit_program(jax.device_put(members, sharding), thresholds, free,
+                                    options.program_key(), mesh)
     size = jax.tree_util.tree_leaves(members)[0].shape[0] // len(devices)
     outs = [fit_program(jax.device_put(jax.tree_util.tree_map(lambda x, k=k: x[k * size:(k + 1) * size],
                                                               members), device), free, options)

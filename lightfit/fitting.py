@@ -9,7 +9,8 @@ free parameters, precision, pixel bucket); each group is one compiled, vmapped p
 power of two, and sharded over the given devices), and the host turns the numbers into `FitResult` words.
 
 **Devices.** With several local devices a group's batch is split evenly across them
-(`lightfit.engine.fit_on_devices`: each device fits its own members, no communication). Across hosts, start
+(`lightfit.engine.fit_on_devices`: each device fits its own members, no communication; with the default
+solver one program compiled once for all of them). Across hosts, start
 every process with ``jax.distributed.initialize()``, give each process its own slice of the captures and
 call `fit_batch` there.
 

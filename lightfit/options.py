@@ -1,15 +1,16 @@
 """`FitOptions`: how a fit is solved (static data: every field but the acceptance levels, which travel as
 `Thresholds` arrays, is part of the compiled program's key).
 
-Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg with an explicitly chosen linear solver
-(``"cholesky"`` = normal equations with Cholesky, the default: the Jacobian is tall and thin, so ``J^T J`` is
-a small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR), and BFGS on the sum of
-squares. ``lm`` + ``"structured"`` is `lightfit.solver.NormalLevenbergMarquardt` (an optimistix solver that
-forms the normal equations from the structured Jacobian itself: ~3 steps instead of 5-19 and one evaluation
-per step; not the default yet: on the dim 8-bit hard case ``dark_peak_1pct`` it ran to ``max_steps`` where
-optimistix's LM converges in ~96 steps); the other combinations are optimistix's solvers with lineax. On
-this project's 2-core CPU, lineax's default QR path was seen to return different, sometimes non-finite,
-results for identical inputs, so the default is deliberate and repeatability is tested.
+Solvers: Levenberg–Marquardt (default), Gauss–Newton and Dogleg, and BFGS on the sum of squares. The default
+``lm`` runs `lightfit.solver.NormalLevenbergMarquardt` (``linear_solver="structured"``): an optimistix solver
+that forms the ``p x p`` normal equations from the structured Jacobian itself, one evaluation per step and
+~3 steps for an easy capture (optimistix's LM with lineax took 5-19 and evaluates twice per step), and,
+having no lineax operators, it runs under ``shard_map`` (one program for a batch over several devices,
+`lightfit.engine.fit_on_devices`). ``lm``, ``gn`` and ``dogleg`` with an explicit lineax linear solver
+(``"cholesky"`` = normal equations with Cholesky, the default of gn/dogleg: the Jacobian is tall and thin, so
+``J^T J`` is a small dense matrix; ``"svd"`` for rank-deficient problems; ``"qr"`` lineax's QR) are
+optimistix's own. On this project's 2-core CPU, lineax's default QR path was seen to return different,
+sometimes non-finite, results for identical inputs, so the default is deliberate and repeatability is tested.
 """
 
 from __future__ import annotations
@@ -43,8 +44,10 @@ class FitOptions:
 
     Attributes:
         solver: ``"lm"`` (Levenberg–Marquardt), ``"gn"`` (Gauss–Newton), ``"dogleg"`` or ``"bfgs"``.
-        linear_solver: ``"cholesky"`` (normal equations), ``"svd"`` or ``"qr"`` for lm/gn/dogleg;
-            ``"structured"`` (lm only): `lightfit.solver.NormalLevenbergMarquardt`.
+        linear_solver: ``"auto"`` (default: ``"structured"`` for lm, ``"cholesky"`` otherwise; resolved
+            when the options are made, so ``FitOptions().linear_solver == "structured"``); ``"structured"``
+            (lm only): `lightfit.solver.NormalLevenbergMarquardt`; ``"cholesky"`` (lineax normal equations),
+            ``"svd"`` or ``"qr"``: optimistix's solvers with that lineax solver.
         rtol, atol: termination tolerances, applied with an RMS norm to the step in Jacobi-scaled parameters
             (one unit is about one standard error): ``lm`` + ``structured`` stops when its next step is
             below ``atol + rtol |theta|``; optimistix's solvers (Cauchy criterion) when the last
@@ -92,7 +95,7 @@ class FitOptions:
     """
 
     solver: SolverName = "lm"
-    linear_solver: str = "cholesky"
+    linear_solver: str = "auto"
     rtol: float | None = None
     atol: float | None = None
     max_steps: int = 100
@@ -114,6 +117,8 @@ class FitOptions:
     def __post_init__(self):
         if self.solver not in SOLVERS:
             raise InvalidSceneError(f"fit: solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.linear_solver == "auto":  # resolved here, so the program key and the report name the choice
+            object.__setattr__(self, "linear_solver", "structured" if self.solver == "lm" else "cholesky")
         if self.linear_solver == "structured" and self.solver != "lm":
             raise InvalidSceneError("fit: linear_solver 'structured' is for solver 'lm' only")
         if self.linear_solver not in LINEAR_SOLVERS and self.linear_solver != "structured":

@@ -96,17 +96,23 @@ SHARDED_SCRIPT = textwrap.dedent("""
     from batch_scene import build_problems
     from lightfit.fitting import fit_batch
     assert len(jax.devices()) == 2, jax.devices()
+    compiled = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, duration, **kw: compiled.append(kw.get("fun_name", "?"))
+        if event == "/jax/core/compile/backend_compile_duration" else None)
     photos = list(np.load(sys.argv[1])["photos"])
     problems, free, _, _ = build_problems(photos=photos, count=len(photos), size=int(sys.argv[2]))
     results, stats = fit_batch(problems, free, devices=jax.devices())
     json.dump({"values": [r.values.tolist() for r in results], "devices": stats.devices,
-               "status": [r.status for r in results]}, sys.stdout)
+               "status": [r.status for r in results],
+               "engine_compiles": sum("fit_program" in name for name in compiled)}, sys.stdout)
 """)
 
 
 def test_sharded_batch_equals_single_device(problems, single_fits, tmp_path):
-    """With 2 forced host devices (a fresh process) a batch of 2 is split over them, one member each, and
-    gives the results of this process's single fits of the same photos to 1% of a standard error."""
+    """With 2 forced host devices (a fresh process) a batch of 2 is split over them, one member each, by one
+    engine program compiled once for both devices, and gives the results of this process's single fits of
+    the same photos to 1% of a standard error."""
     _, _, _, photos = problems
     np.savez(tmp_path / "photos.npz", photos=np.stack(photos[:2]))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
@@ -116,6 +122,7 @@ def test_sharded_batch_equals_single_device(problems, single_fits, tmp_path):
     assert completed.returncode == 0, completed.stderr[-3000:]
     out = json.loads(completed.stdout)
     assert out["devices"] == 2 and out["status"] == ["converged"] * 2
+    assert out["engine_compiles"] == 1, "the engine program should compile once for both devices"
     single = single_fits[:2]
     difference = np.abs(np.asarray(out["values"]) - np.asarray([r.values for r in single]))
     spread = np.asarray([r.std for r in single])

@@ -1,6 +1,7 @@
 """Repeatability: the same fit, run 20 times in one process, gives bit-identical results for every solver
-(Levenberg–Marquardt, Gauss–Newton, Dogleg with each linear solver -- Cholesky on the normal equations, SVD,
-QR -- and BFGS, which solves no linear system).
+(Levenberg–Marquardt on the structured normal equations, the default; Levenberg–Marquardt, Gauss–Newton and
+Dogleg with each of lineax's linear solvers -- Cholesky on the normal equations, SVD, QR -- and BFGS, which
+solves no linear system).
 
 The problem is small on purpose, since the cost is one compilation per solver: a 32 x 32 photo of an
 icosphere (162 vertices, ~640 foreground pixels), diffuse, one directional light (direction and RGB
@@ -11,7 +12,7 @@ guards against. `FitResult` values, standard errors and covariance are compared 
 
 The default run checks two combinations (``CI``; one compilation each): the default solver, and Dogleg with
 QR (another solver and another linear solver: non-determinism would come from the execution, which they
-share, more than from the solver); tests/slow/test_repeatability_all.py checks the other eight
+share, more than from the solver); tests/slow/test_repeatability_all.py checks the other nine
 (``COMBINATIONS`` minus ``CI``).
 """
 
@@ -32,9 +33,10 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 RUNS = 20
 VIEW = unit((0.2, 0.3, 1.0))
 NOISE = lf.NoiseModel(gain=0.0, read_sigma=0.01, bit_depth=32, srgb=False)
-COMBINATIONS = [(solver, linear) for solver in ("lm", "gn", "dogleg") for linear in ("cholesky", "svd", "qr")]
+COMBINATIONS = [("lm", "structured")] + [(solver, linear) for solver in ("lm", "gn", "dogleg")
+                                         for linear in ("cholesky", "svd", "qr")]
 COMBINATIONS.append(("bfgs", "cholesky"))  # the linear solver is not used by BFGS: one row
-CI = [("lm", "cholesky"), ("dogleg", "qr")]  # the default solver first
+CI = [("lm", "structured"), ("dogleg", "qr")]  # the default solver first
 
 
 @functools.lru_cache(maxsize=1)
@@ -62,7 +64,7 @@ def check_bit_identical(solver: str, linear_solver: str) -> None:
     problem, free, start = problem_and_start()
     # The default solver with the default search is the program every fit of this structure (one directional
     # light, ambient and shininess held) compiles, e.g. tests/test_engine.py's; the others need one start.
-    default = (solver, linear_solver) == (lf.FitOptions.solver, lf.FitOptions.linear_solver)
+    default = (solver, linear_solver) == (lf.FitOptions().solver, lf.FitOptions().linear_solver)
     options = lf.FitOptions(solver=solver, linear_solver=linear_solver, n_starts=lf.FitOptions.n_starts
                             if default else 1)
     results = [fit_problem(problem, free, options=options, initial_rig=start, noise=NOISE)

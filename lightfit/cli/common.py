@@ -13,7 +13,7 @@ from lightfit.cli.console import UsageError
 
 PRECISIONS = ("f32", "f64")
 SOLVERS = ("lm", "gn", "dogleg", "bfgs")
-LINEAR_SOLVERS = ("cholesky", "svd", "qr")
+LINEAR_SOLVERS = ("auto", "structured", "cholesky", "svd", "qr")
 ROBUST = ("none", "huber", "cauchy")
 
 
@@ -92,8 +92,10 @@ def add_solver_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("solver")
     group.add_argument("--solver", choices=SOLVERS, default="lm",
                        help="lm (Levenberg-Marquardt, default), gn (Gauss-Newton), dogleg or bfgs")
-    group.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="cholesky",
-                       help="for lm/gn/dogleg: cholesky (normal equations, default), svd or qr")
+    group.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
+                       help="auto (default: structured for lm, cholesky for gn/dogleg); structured (lm only: "
+                            "Levenberg-Marquardt on the normal equations of the structured Jacobian); "
+                            "cholesky (lineax normal equations), svd or qr")
     group.add_argument("--max-steps", type=positive_int, default=100, help="solver step cap (default 100)")
     group.add_argument("--starts", type=positive_int, default=4,
                        help="closed-form starts solved in parallel (default 4)")

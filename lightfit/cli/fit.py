@@ -79,7 +79,7 @@ class FitSettings:
     overwrite: bool = False
     precision: str = "f32"
     solver: str = "lm"
-    linear_solver: str = "cholesky"
+    linear_solver: str = "auto"
     max_steps: int = 100
     starts: int = 4
     robust: str | None = None
@@ -96,7 +96,7 @@ class FitSettings:
                    per_image=getattr(args, "per_image", False), batch=getattr(args, "batch", False),
                    plots=args.plots, overwrite=args.overwrite,
                    precision=args.precision, solver=getattr(args, "solver", "lm"),
-                   linear_solver=getattr(args, "linear_solver", "cholesky"),
+                   linear_solver=getattr(args, "linear_solver", "auto"),
                    max_steps=getattr(args, "max_steps", 100), starts=getattr(args, "starts", 4),
                    robust=None if robust in (None, "none") else robust,
                    per_image_robust="huber" if robust is None else (None if robust == "none" else robust),

@@ -1,5 +1,5 @@
-"""The slow variant of tests/test_repeatability.py: the eight solver / linear-solver combinations the default
-run leaves out (it checks two: lm-cholesky and dogleg-qr; see tests/slow/conftest.py)."""
+"""The slow variant of tests/test_repeatability.py: the nine solver / linear-solver combinations the default
+run leaves out (it checks two: lm-structured and dogleg-qr; see tests/slow/conftest.py)."""
 
 from __future__ import annotations
 
