@@ -181,9 +181,16 @@ def check_fit(case):
         return
     with in_precision("float32"):
         result = fitted(case, "float32")
-    event(f"status: {result.status}")
+    solver_status, _, verdict = result.status.partition("inadequate: ")
+    event(f"status: {solver_status.rstrip('; ') or 'converged'}{'; inadequate' if verdict else ''}")
     event("flagged" if result.flags else "no flags")
-    assert result.status in set(STATUS_TEXT.values())
+    # A solver's status, the verdict's "inadequate: ..." (the data contradict the answer: a clear result,
+    # never a success), or both ("<solver status>; inadequate: ...").
+    assert (solver_status.removesuffix("; ") in set(STATUS_TEXT.values()) if solver_status else verdict), \
+        result.status
+    assert not (verdict and result.success), result.status
+    if verdict:
+        assert verdict.startswith(("reduced chi-square", "a start of the search scored")), result.status
     arrays = dict(values=result.values, std=result.std, covariance=result.covariance,
                   correlation=result.correlation, chi2=result.chi2, reduced_chi2=result.reduced_chi2,
                   rig=result.rig, material=result.material)
