@@ -666,13 +666,25 @@ def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsy
     assert cli.main(["fit", str(first), "--batch", "--per-image", "--out", str(tmp_path / "x")]) == 2
 
 
-def test_batch_honours_starts_and_records_the_history(good, tmp_path):
-    """--batch goes through the same engine as a single fit: ``--starts`` is its start budget (at most that
-    many are solved; before, --batch silently used 1) and with plots the convergence history of the final
-    solve is recorded (before: an empty convergence plot)."""
+def test_batch_honours_starts_and_records_the_history(good, tmp_path, monkeypatch):
+    """--batch goes through the same engine as a single fit: ``--starts`` is its start budget (the engine
+    program is given ``n_starts=2``, and at most that many are solved; before, --batch silently used 1) and
+    with plots the convergence history of the final solve is recorded (before: an empty convergence plot)."""
+    from lightfit import fitting
+
+    engine_options = []
+    run_engine = fitting.fit_on_devices
+
+    def recording(members, free, options, devices):
+        engine_options.append(options)
+        return run_engine(members, free, options, devices)
+
+    monkeypatch.setattr(fitting, "fit_on_devices", recording)
     first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
     out = tmp_path / "out"
     assert cli.main(["fit", str(first), str(second), "--batch", "--starts", "2", "--out", str(out)]) == 0
+    assert engine_options and all(o.n_starts == 2 and o.record_history for o in engine_options), \
+        engine_options
     for name in ("first", "second"):
         data = _result(out, name)
         assert data["success"] is True and 1 <= data["solver"]["starts"] <= 2
