@@ -650,11 +650,12 @@ def _sharded_fit_program(members: EngineInput, thresholds: Thresholds, free: Fre
                          in_specs=(batch, replicated), out_specs=batch, check_vma=False)(members, thresholds)
 
 
-def shards_in_one_program(options: FitOptions) -> bool:
-    """Whether a batch over several devices runs as one SPMD program (`_sharded_fit_program`): with the
-    default solver (`NormalLevenbergMarquardt`). lineax's operators inside optimistix's other solvers fail
-    their structure checks under ``shard_map``; those batches run one program per device."""
-    return options.solver == "lm" and options.linear_solver == "structured"
+def shards_in_one_program(options: FitOptions, dtype) -> bool:
+    """Whether a batch over several devices runs as one SPMD program (`_sharded_fit_program`): when the
+    engine's solver is `NormalLevenbergMarquardt` (the default). lineax's operators inside optimistix's
+    other solvers fail their structure checks under ``shard_map``; those batches run one program per
+    device."""
+    return isinstance(engine_solver(options, dtype), NormalLevenbergMarquardt)
 
 
 def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptions, devices) -> EngineOutput:
@@ -666,10 +667,11 @@ def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptio
     backend deadlocked on it with forced host devices; ``shard_map`` keeps every loop local.)"""
     if len(devices) == 1:
         return fit_program(members, free, options)
-    if shards_in_one_program(options):
+    dtype = members.problem.observed.dtype
+    if shards_in_one_program(options, dtype):
         mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-        thresholds = Thresholds.of(options, members.problem.observed.dtype)
+        thresholds = Thresholds.of(options, dtype)
         return _sharded_fit_program(jax.device_put(members, sharding), thresholds, free,
                                     options.program_key(), mesh)
     size = jax.tree_util.tree_leaves(members)[0].shape[0] // len(devices)
