@@ -67,7 +67,7 @@ from lightfit.result import status_index
 from lightfit.scene import LightRig, Material
 from lightfit.sensor import NoiseModel
 from lightfit.shading import shade_light
-from lightfit.solver import NormalLevenbergMarquardt
+from lightfit.solver import EVALUATION_STEPS, NormalLevenbergMarquardt
 
 # The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
 # optimistix's LM starts with damping lambda = 1; the factor makes that initial damping 1e-4 relative, so the
@@ -250,8 +250,9 @@ def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
     solver = engine_solver(options, problem.observed.dtype)
     if not isinstance(solver, NormalLevenbergMarquardt):
         param = jacobi_scaled(problem, param, options)
+    evaluation = _evaluation_steps(solver)
     solution = optx.least_squares(solver_residuals(options), solver, param.zeros(), args=(problem, param),
-                                  max_steps=options.max_steps, throw=False)
+                                  max_steps=options.max_steps + evaluation, throw=False)
     theta = solution.value
     if isinstance(solver, NormalLevenbergMarquardt):  # it holds the residuals at its solution
         r = solution.state.residual
@@ -259,7 +260,15 @@ def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
         r = residuals(theta, (problem, param, options.robust, options.robust_scale))
     cost = 0.5 * jnp.sum(r ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-    return param, theta, cost, r, status_index(solution.result), solution.stats["num_steps"]
+    steps = jnp.maximum(solution.stats["num_steps"] - evaluation, 0)
+    return param, theta, cost, r, status_index(solution.result), steps
+
+
+def _evaluation_steps(solver) -> int:
+    """optimistix steps a solver spends before its first proposed step (`lightfit.solver.EVALUATION_STEPS`
+    for the default solver, whose first step evaluates the start; 0 for optimistix's, whose ``init`` does):
+    ``max_steps`` and the reported step counts are of proposed steps for every solver."""
+    return EVALUATION_STEPS if isinstance(solver, NormalLevenbergMarquardt) else 0
 
 
 @jit(static_argnames=("options",))
@@ -300,23 +309,28 @@ def misfit_ratio(problem: Problem, r: jnp.ndarray, num_parameters: int) -> jnp.n
 
 def _stepped_history(problem: Problem, param: Parameterization, options: FitOptions) -> tuple:
     """Cost after each step of the solver from ``param``'s anchor (already Jacobi-scaled), stepped with the
-    solver's own ``init``/``step``/``terminate`` as optimistix iterates: ``(max_steps + 1,)`` costs (NaN after
-    the last step) and their count."""
+    solver's own ``init``/``step``/``terminate`` as optimistix iterates: ``(max_steps + 1,)`` costs (the
+    start's first, NaN after the last step) and their count."""
     solver = engine_solver(options, problem.observed.dtype)
     residual_fn = solver_residuals(options)
     args = (problem, param)
+    evaluation = _evaluation_steps(solver)
 
     def fn(y, a):
         return residual_fn(y, a), None
 
-    def cost(y):
+    def cost(y, state):
+        if isinstance(solver, NormalLevenbergMarquardt):  # its residuals at y: no second evaluation
+            return 0.5 * jnp.sum(state.residual ** 2)
         return 0.5 * jnp.sum(residuals(y, (problem, param, options.robust, options.robust_scale)) ** 2)
 
     y0 = param.zeros()
     f_struct = jax.ShapeDtypeStruct((problem.num_pixels * 3,), problem.observed.dtype)
     state = solver.init(fn, y0, args, {}, f_struct, None, frozenset())
     dynamic, static = eqx.partition(state, eqx.is_array)
-    history = jnp.full(options.max_steps + 1, jnp.nan, problem.observed.dtype).at[0].set(cost(y0))
+    history = jnp.full(options.max_steps + 1, jnp.nan, problem.observed.dtype)
+    if not evaluation:  # the start's cost, which the default solver's first step records
+        history = history.at[0].set(cost(y0, state))
     done0, _ = solver.terminate(fn, y0, args, {}, state, frozenset())
 
     def cond(carry):
@@ -328,10 +342,11 @@ def _stepped_history(problem: Problem, param: Parameterization, options: FitOpti
         state = eqx.combine(static, dynamic)
         y, state, _ = solver.step(fn, y, args, {}, state, frozenset())
         done, _ = solver.terminate(fn, y, args, {}, state, frozenset())
-        history = history.at[count].set(cost(y))
+        history = history.at[count].set(cost(y, state))
         return y, eqx.partition(state, eqx.is_array)[0], count + 1, done, history
 
-    _, _, count, _, history = jax.lax.while_loop(cond, body, (y0, dynamic, jnp.array(1), done0, history))
+    _, _, count, _, history = jax.lax.while_loop(cond, body, (y0, dynamic, jnp.array(1 - evaluation), done0,
+                                                              history))
     return history, count
 
 

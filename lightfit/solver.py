@@ -28,10 +28,15 @@ optimistix's Cauchy criterion makes, sits at float32's resolution of the cost an
 between 5 and 18 for draws of one easy capture). A point of non-finite residuals or Jacobian is never
 accepted; a non-finite start stops at once with ``RESULTS.nonfinite``.
 
+``init`` evaluates nothing: the first ``step`` evaluates the start (the step is zero, and it is taken if the
+residuals there are finite), so a compiled solve holds one copy of the residual-and-Jacobian code, inside
+its loop, not a second one before it (that copy was ~12% of a whole fit's program and of its compile time).
+optimistix's step count therefore includes that evaluation (`EVALUATION_STEPS`): a start that is already
+optimal (the re-weighting solve from a solution) costs one evaluation and no proposed step.
+
 Compared with `optimistix.LevenbergMarquardt` (lineax operators around a ``jax.linearize`` of the residuals),
 there is no operator materialization, no ``J v`` products for the trust region's prediction and no second
-evaluation per step; a start that is already optimal (the re-weighting solve from a solution) costs one
-evaluation and no step.
+evaluation per step.
 """
 
 from __future__ import annotations
@@ -57,6 +62,8 @@ SMALL_STEP = 0.1
 # ... and only while the direct change is below this many float epsilons of the cost (its rounding in a sum
 # of many residuals, each rounded relative to a model value up to ~1e3 times the residual).
 ROUNDING_BOUND = 1e4
+# optimistix counts this many steps before the first proposed one: the evaluation of the start.
+EVALUATION_STEPS = 1
 
 
 class _State(eqx.Module):
@@ -67,6 +74,7 @@ class _State(eqx.Module):
     damping: Float[Array, ""]
     growth: Float[Array, ""]  # the damping's factor after the next rejection (Nielsen's nu)
     step: Float[Array, " p"]  # the next step from the current point, scaled
+    evaluated: Bool[Array, ""]  # whether the start has been evaluated (the first step does it)
     terminate: Bool[Array, ""]
     result: optx.RESULTS
 
@@ -124,23 +132,22 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         if aux_struct is not None and self.linearize is not None:
             raise ValueError("NormalLevenbergMarquardt: a residual function with auxiliary output needs "
                              "linearize=None")
-        r, gram, rhs, finite = self._evaluate(fn, y, args)
-        scale = _column_norms(jnp.where(finite, gram, 0.0))
-        hessian = jnp.where(finite, gram / jnp.outer(scale, scale), 0.0)
-        gradient = jnp.where(finite, rhs / scale, 0.0)
-        damping = jnp.asarray(INITIAL_DAMPING, hessian.dtype)
-        step = damped_step(hessian, gradient, damping)
-        return _State(residual=r, hessian=hessian, gradient=gradient, column_scale=scale, damping=damping,
-                      growth=jnp.asarray(2.0, hessian.dtype), step=step,
-                      terminate=~finite | self._small(step, y, scale),
-                      result=optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.nonfinite))
+        p = y.shape[0]
+        dtype = jnp.result_type(y)
+        # Nothing evaluated yet: a zero step, so that the first `step` evaluates the start itself.
+        return _State(residual=jnp.zeros(f_struct.shape, f_struct.dtype), hessian=jnp.zeros((p, p), dtype),
+                      gradient=jnp.zeros(p, dtype), column_scale=jnp.ones(p, dtype),
+                      damping=jnp.asarray(INITIAL_DAMPING, dtype), growth=jnp.asarray(2.0, dtype),
+                      step=jnp.zeros(p, dtype), evaluated=jnp.asarray(False), terminate=jnp.asarray(False),
+                      result=optx.RESULTS.successful)
 
     def step(self, fn, y, args, options: dict[str, Any], state: _State, tags):
-        scale = state.column_scale
-        trial = y + state.step / scale
+        first = ~state.evaluated  # the evaluation of the start: its step is zero
+        trial = y + state.step / state.column_scale
         r, gram, rhs, finite = self._evaluate(fn, trial, args)
-        hessian = gram / jnp.outer(scale, scale)
-        gradient = rhs / scale
+        scale = jnp.where(first, _column_norms(jnp.where(finite, gram, 0.0)), state.column_scale)
+        hessian = jnp.where(finite, gram / jnp.outer(scale, scale), 0.0)
+        gradient = jnp.where(finite, rhs / scale, 0.0)
         delta = state.step
         predicted = -(jnp.dot(state.gradient, delta) + 0.5 * jnp.dot(delta, state.hessian @ delta))
         # The cost's actual change, from the residuals; for a small step from the gradients at both ends
@@ -155,19 +162,22 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         small = (self.norm(delta) <= SMALL_STEP) & (jnp.abs(actual) <= rounding)
         actual = jnp.where(small, trapezoid, actual)
         ratio = actual / jnp.where(predicted > 0, predicted, jnp.inf)
-        accept = finite & jnp.isfinite(actual) & (ratio > ACCEPT_RATIO)
+        accept = finite & (first | (jnp.isfinite(actual) & (ratio > ACCEPT_RATIO)))
         damping = jnp.where(accept, state.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),
                             state.damping * state.growth)
-        damping = jnp.clip(damping, MIN_DAMPING, MAX_DAMPING)
-        growth = jnp.where(accept, 2.0, 2.0 * state.growth)
+        damping = jnp.where(first, state.damping, jnp.clip(damping, MIN_DAMPING, MAX_DAMPING))
+        growth = jnp.where(accept | first, 2.0, 2.0 * state.growth)
         y = jnp.where(accept, trial, y)
-        residual = jnp.where(accept, r, state.residual)
+        residual = jnp.where(accept | first, r, state.residual)
         hessian = jnp.where(accept, hessian, state.hessian)
         gradient = jnp.where(accept, gradient, state.gradient)
         step = damped_step(hessian, gradient, damping)
+        # A start whose residuals or Jacobian are not finite stops at once.
+        failed = first & ~finite
         state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,
                        damping=damping, growth=jnp.minimum(growth, 1e10), step=step,
-                       terminate=self._small(step, y, scale), result=state.result)
+                       evaluated=jnp.asarray(True), terminate=failed | self._small(step, y, scale),
+                       result=optx.RESULTS.where(failed, optx.RESULTS.nonfinite, state.result))
         return y, state, None
 
     def terminate(self, fn, y, args, options, state: _State, tags):

@@ -13,7 +13,7 @@ from scipy.optimize import least_squares
 
 from lightfit.compiler import jit
 from lightfit.options import FitOptions
-from lightfit.solver import NormalLevenbergMarquardt
+from lightfit.solver import EVALUATION_STEPS, NormalLevenbergMarquardt
 
 # A small nonlinear least-squares problem: two exponentials with offsets, parameters of very different scales.
 _T = np.linspace(0.0, 4.0, 200)
@@ -69,13 +69,13 @@ def test_reaches_scipy_optimum(x64, reference, structured):
 
 
 def test_optimal_start_takes_no_step(x64, reference):
-    """A start at the optimum stops at once (one evaluation, no step), as the re-weighting solve from a
-    solution does."""
+    """A start at the optimum stops at once (one evaluation, no proposed step), as the re-weighting solve
+    from a solution does."""
     data, start, _ = reference
     solver = FitOptions(linear_solver="structured").make_solver(jnp.float64)
     solution, _, _ = _solve(solver, jnp.asarray(start), jnp.asarray(data))
     value, result, steps = _solve(solver, solution, jnp.asarray(data))
-    assert result == optx.RESULTS.successful and int(steps) == 0
+    assert result == optx.RESULTS.successful and int(steps) == EVALUATION_STEPS == 1
     np.testing.assert_array_equal(np.asarray(value), np.asarray(solution))
 
 
@@ -86,7 +86,7 @@ def test_non_finite_start_and_max_steps(x64, reference):
     solver = FitOptions(linear_solver="structured").make_solver(jnp.float64)
     bad = jnp.asarray(start).at[1].set(1000.0)  # exp(4000) overflows: finite start, infinite residuals
     assert _solve(solver, bad, jnp.asarray(data))[1] == optx.RESULTS.nonfinite
-    assert _solve(solver, jnp.asarray(start), jnp.asarray(data), max_steps=1)[1] \
+    assert _solve(solver, jnp.asarray(start), jnp.asarray(data), max_steps=1 + EVALUATION_STEPS)[1] \
         == optx.RESULTS.nonlinear_max_steps_reached
 
 
@@ -124,6 +124,8 @@ def test_a_small_step_onto_a_flat_plateau_that_raises_the_cost_is_rejected(x64):
     y0 = jnp.zeros(1)
     f_struct = jax.ShapeDtypeStruct((1,), y0.dtype)
     state = solver.init(fn, y0, None, {}, f_struct, None, frozenset())
+    _, state, _ = solver.step(fn, y0, None, {}, state, frozenset())  # the evaluation of the start
+    np.testing.assert_array_equal(np.asarray(state.residual), [1.0])
     state = eqx.tree_at(lambda s: s.step, state, jnp.array([0.06]))  # a small step across the cliff
     y, new_state, _ = solver.step(fn, y0, None, {}, state, frozenset())
     np.testing.assert_array_equal(np.asarray(y), np.asarray(y0))  # rejected: the point stays
