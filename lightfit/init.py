@@ -288,8 +288,12 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         ambient_image = jnp.zeros_like(ambient_image)
     # Fixed columns of every partial rig: its lights (filled step by step), the ambient, and an environment's
     # basis (signed coefficients); the candidate's column is appended last.
-    m0 = jnp.arange(beam) % usable.shape[0]
-    images0 = jnp.zeros((beam,) + problem.observed.shape + (num_lights + 1,), dtype)
+    # The partial rigs before the first step: one empty rig per material. With one light to place, the only
+    # step scores additions to those alone (the beam it keeps is wider); with several, the loop's carry has
+    # the beam's width from the start (elements past the materials unused), as every step must.
+    parents = usable.shape[0] if num_lights == 1 else beam
+    m0 = jnp.arange(parents) % usable.shape[0]
+    images0 = jnp.zeros((parents,) + problem.observed.shape + (num_lights + 1,), dtype)
     images0 = images0.at[..., num_lights].set(ambient_image[m0])
     if environment is not None:
         environment_images = jax.vmap(lambda m: problem.exposure * environment_basis(
@@ -297,13 +301,13 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         images0 = jnp.concatenate([images0, environment_images[m0]], axis=-1)
     signed = np.arange(images0.shape[-1] + 1) > num_lights
     signed[-1] = False
-    empty_cost = jnp.where((jnp.arange(beam) < usable.shape[0]) & usable[m0], 0.5 * jnp.sum(target_square),
-                           jnp.inf)
+    empty_cost = jnp.where((jnp.arange(parents) < usable.shape[0]) & usable[m0],
+                           0.5 * jnp.sum(target_square), jnp.inf)
     state = _Beam(material=m0, remaining=jnp.tile(jnp.asarray([kinds.count(k) for k in distinct_kinds],
-                                                              jnp.int32), (beam, 1)),
-                  kind=jnp.full((beam, num_lights), -1, jnp.int32),
-                  direction=jnp.zeros((beam, num_lights, 3), dtype),
-                  rung=jnp.zeros((beam, num_lights), jnp.int32),
+                                                              jnp.int32), (parents, 1)),
+                  kind=jnp.full((parents, num_lights), -1, jnp.int32),
+                  direction=jnp.zeros((parents, num_lights, 3), dtype),
+                  rung=jnp.zeros((parents, num_lights), jnp.int32),
                   images=images0, cost=empty_cost)
 
     def step(s, state):
@@ -334,21 +338,24 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
             width = min(_SCORE_CHUNK, count)
             padded = np.minimum(np.arange(-(-count // width) * width), count - 1) + offsets[k]
             chunks = jnp.asarray(padded.reshape(-1, width), jnp.int32)
-            costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, beam)[:count])
-        costs = jnp.concatenate(costs).T  # (B, C)
+            costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, state.cost.shape[0])[:count])
+        costs = jnp.concatenate(costs).T  # (parents, C)
         allowed = (jnp.take_along_axis(state.remaining, cand_kind[None, :], axis=1) > 0) \
             & jnp.isfinite(state.cost)[:, None]
         costs = jnp.where(allowed & jnp.isfinite(costs), costs, jnp.inf)
         return _select_distinct(s, state, costs, cand_kind, cand_dir, cand_rung, candidate_image, beam)
 
-    if num_lights:
+    if num_lights == 1:
+        state = step(0, state)
+    elif num_lights:
         state = jax.lax.fori_loop(0, num_lights, step, state)
     return _beam_rigs(problem, template, materials, state, kinds, distinct_kinds, fit_ambient)
 
 
 def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, candidate_image,
                      beam: int) -> _Beam:
-    """The ``beam`` best additions ``costs (B, C)`` that are distinct basins (see `search_starts`)."""
+    """The ``beam`` best additions ``costs (parents, C)`` to the partial rigs ``state`` that are distinct
+    basins (see `search_starts`): a `_Beam` of ``beam`` elements."""
     cos_basin = np.cos(np.radians(BASIN_DEG))
     filled = jnp.arange(state.kind.shape[1]) < s  # (K,) slots chosen before this step
 
@@ -389,8 +396,11 @@ def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, can
         new = jax.tree_util.tree_map(lambda store, value: store.at[i].set(value), new, element)
         return costs, children, new
 
-    new = (state.material, state.remaining, state.kind, state.direction, state.rung, state.images, state.cost)
-    _, _, new = jax.lax.fori_loop(0, beam, pick, (costs, jnp.zeros(beam, jnp.int32), new))
+    # (every element is written by a pick: unfilled ones with an infinite cost)
+    new = jax.tree_util.tree_map(lambda x: jnp.zeros((beam,) + x.shape[1:], x.dtype),
+                                 (state.material, state.remaining, state.kind, state.direction, state.rung,
+                                  state.images, state.cost))
+    _, _, new = jax.lax.fori_loop(0, beam, pick, (costs, jnp.zeros(costs.shape[0], jnp.int32), new))
     return _Beam(*new)
 def _take(tree, index):
     return jax.tree_util.tree_map(lambda x: x[index], tree)
