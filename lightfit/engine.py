@@ -92,10 +92,11 @@ class NoiseParameters(eqx.Module):
 
     @classmethod
     def of(cls, noise: NoiseModel | None, dtype) -> NoiseParameters:
+        """Host (NumPy) scalars: a program's inputs, transferred with its call."""
         if noise is None:
-            return cls(*(jnp.zeros((), dtype) for _ in range(3)), jnp.asarray(True))
-        return cls(jnp.asarray(noise.gain, dtype), jnp.asarray(noise.read_sigma, dtype),
-                   jnp.asarray(noise.quantization_step, dtype), jnp.asarray(bool(noise.srgb)))
+            return cls(*(np.zeros((), dtype) for _ in range(3)), np.asarray(True))
+        return cls(np.asarray(noise.gain, dtype), np.asarray(noise.read_sigma, dtype),
+                   np.asarray(noise.quantization_step, dtype), np.asarray(bool(noise.srgb)))
 
     def weights(self, linear: jnp.ndarray) -> jnp.ndarray:
         """Inverse standard deviations at noiseless linear values."""
@@ -637,6 +638,19 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
     residuals (`lightfit.problem.materialized`)."""
     thresholds = Thresholds.of(options, members.problem.observed.dtype)
     return _fit_program(members, thresholds, free, options.program_key())
+
+
+def fit_one(member: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
+    """`fit_program` of a batch of one from the member itself (no leading axis): the host stacks nothing,
+    the program returns the `EngineOutput` with a batch axis of 1."""
+    thresholds = Thresholds.of(options, member.problem.observed.dtype)
+    return _fit_program_of_one(member, thresholds, free, options.program_key())
+
+
+@jit(static_argnames=("free", "options"))
+def _fit_program_of_one(member: EngineInput, thresholds: Thresholds, free: FreeParameters,
+                        options: FitOptions) -> EngineOutput:
+    return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options, thresholds))
 
 
 def _fit_members(members: EngineInput, thresholds: Thresholds, free: FreeParameters,

@@ -3,10 +3,12 @@
 ``fit`` (a capture folder), ``fit_observations`` (photos and cameras), ``fit_problem`` (a built `Problem`)
 and ``fit_batch`` / ``fit_captures`` (many) build the same per-member inputs (`lightfit.engine.EngineInput`:
 the problem, a template rig, whether it is a user's start, the noise calibration) and run them through
-`lightfit.engine.fit_program`: a single fit is a batch of one, so every path shares one start construction,
-one re-weighting and one template handling. Members are grouped by static structure (light kinds, effects,
-free parameters, precision, pixel bucket); each group is one compiled, vmapped program (its batch padded to a
-power of two, and sharded over the given devices), and the host turns the numbers into `FitResult` words.
+the engine (`lightfit.engine.fit_member`): a single fit is a batch of one, so every path shares one start
+construction, one re-weighting and one template handling. Members are grouped by static structure (light
+kinds, effects, free parameters, precision, pixel bucket); each group is one compiled, vmapped program
+(`lightfit.engine.fit_program`: its batch padded to a power of two, and sharded over the given devices; a
+group of one member on one device is `lightfit.engine.fit_one`, the same function given the member
+unstacked), and the host turns the numbers into `FitResult` words.
 
 **Devices.** With several local devices a group's batch is split evenly across them
 (`lightfit.engine.fit_on_devices`: each device fits its own members, no communication; with the default
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lightfit.effects import Effects, shadows_for
-from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices
+from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices, fit_one
 from lightfit.numerics import chi2_quantile_999
 from lightfit.options import FitOptions
 from lightfit.params import FreeParameters
@@ -180,9 +182,10 @@ def engine_input(problem: Problem, free: FreeParameters, *, initial_rig: LightRi
                                 "shadows off")
     rig = template_rig(free.kinds, initial_rig=initial_rig, templates=templates, environment=free.environment)
     dtype = problem.observed.dtype
-    rig = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype,
-                                                                                    jnp.floating) else x, rig)
-    return EngineInput(problem, rig, jnp.asarray(initial_rig is not None), NoiseParameters.of(noise, dtype))
+    # Host arrays (NumPy): the program's call transfers them with the problem, no eager dispatch per leaf.
+    rig = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype) if np.issubdtype(_dtype_of(x), np.floating)
+                                 else x, rig)
+    return EngineInput(problem, rig, np.asarray(initial_rig is not None), NoiseParameters.of(noise, dtype))
 
 
 # ------------------------------------------------------------------------------------------ batches
@@ -204,7 +207,12 @@ class BatchStats:
 def _group_key(member: EngineInput, free: FreeParameters) -> tuple:
     """Members with equal keys stack into one program: same structure and shapes."""
     leaves, treedef = jax.tree_util.tree_flatten(member)
-    return treedef, tuple((np.shape(leaf), str(jnp.asarray(leaf).dtype)) for leaf in leaves), free
+    return treedef, tuple((np.shape(leaf), str(_dtype_of(leaf))) for leaf in leaves), free
+
+
+def _dtype_of(x) -> np.dtype:
+    """A leaf's dtype without converting it (a JAX array stays on its device)."""
+    return np.dtype(x.dtype) if hasattr(x, "dtype") else np.dtype(jnp.result_type(x))
 
 
 def _batch_size(count: int, devices: int) -> int:
@@ -216,12 +224,12 @@ def _batch_size(count: int, devices: int) -> int:
 def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOptions, devices) -> dict:
     """One compiled call for a group: host NumPy leaves of the real members' `EngineOutput` (and centers)."""
     size = _batch_size(len(members), len(devices))
-    padded = members + [members[0]] * (size - len(members))
-    if size == 1:
-        stacked = jax.tree_util.tree_map(lambda x: jnp.expand_dims(x, 0), padded[0])
+    if size == 1:  # a batch of one: the member as it is (stacking it would dispatch once per leaf)
+        out = jax.device_get(fit_one(members[0], free, options.for_engine()))
     else:
+        padded = members + [members[0]] * (size - len(members))
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
-    out = jax.device_get(fit_on_devices(stacked, free, options.for_engine(), devices))
+        out = jax.device_get(fit_on_devices(stacked, free, options.for_engine(), devices))
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
     return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
 
