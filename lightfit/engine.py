@@ -57,16 +57,17 @@ from lightfit.options import FitOptions, Thresholds
 from lightfit.params import SOLUTION_INTENSITY_FLOOR, FreeParameters, Parameterization, natural_units
 from lightfit.problem import (
     Problem,
+    model_and_jacobian,
     model_values,
     residuals,
     residuals_and_jacobian,
     robust_weight,
     whitened,
+    whitened_linearization,
 )
 from lightfit.result import status_index
 from lightfit.scene import LightRig, Material
 from lightfit.sensor import NoiseModel
-from lightfit.shading import shade_light
 from lightfit.solver import EVALUATION_STEPS, NormalLevenbergMarquardt
 
 # The solver sees residuals times this constant. With Jacobi-scaled parameters J^T J is ~ identity, and
@@ -405,7 +406,9 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
     """Numbers at a solution (re-anchored there): see `EngineOutput`."""
     param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
     rig, material = param.unpack(param.zeros())  # the anchored (normalized, floored unseen) solution itself
-    r, jacobian = residuals_and_jacobian(param.zeros(), problem, param, options.robust, options.robust_scale)
+    # One pass of the shader: the model, its Jacobian and each light's own image (to switch it off).
+    model, model_jacobian, images = model_and_jacobian(param.zeros(), problem, param)
+    r, jacobian = whitened_linearization(problem, model, model_jacobian, options.robust, options.robust_scale)
     ndata = 3 * jnp.sum(problem.valid)
     nfree = jnp.maximum(ndata - free.size, 1)
     if options.robust is None:
@@ -414,18 +417,15 @@ def assess_solution(problem: Problem, free: FreeParameters, rig: LightRig, mater
         scale = 1.0 if problem.noise_known else chi2 / nfree
         covariance, singular_values, unconstrained = covariance_from_jacobian(jacobian, scale)
     else:  # chi2 of the plain whitened residuals; the M-estimator's sandwich covariance
-        plain_r, plain_jacobian = residuals_and_jacobian(param.zeros(), problem, param, None, 0.0)
+        plain_r, plain_jacobian = whitened_linearization(problem, model, model_jacobian, None, 0.0)
         chi2 = jnp.sum(plain_r ** 2)
         finite = jnp.isfinite(chi2) & jnp.all(jnp.isfinite(plain_jacobian))
         covariance, singular_values, unconstrained = sandwich_covariance(plain_r, plain_jacobian, options)
     values, factor = natural_units(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
-    # Each light alone, to switch it off: the image is linear in the lights.
-    images = [problem.exposure * shade_light(problem.gbuffer, light, material, problem.effects, index)
-              for index, light in enumerate(rig.lights)]
-    model = model_values(problem, rig, material)
     plain = chi2  # (both branches above: the plain whitened residuals' chi-square)
+    # Each light switched off: the image is linear in the lights.
     chi2_off = jnp.stack([jnp.sum(whitened(problem, model - image, None, 0.0) ** 2) for image in images]) \
-        if images else jnp.zeros(0, chi2.dtype)
+        if rig.lights else jnp.zeros(0, chi2.dtype)
     lit = jnp.stack([initial.lit_fraction(problem, light) for light in rig.lights]) if rig.lights \
         else jnp.zeros(0, chi2.dtype)
     return dict(rig=rig, material=material, values=values, factor=factor, covariance=covariance,

@@ -414,15 +414,23 @@ def _add_environment(theta, param, gbuffer, effects, model, jacobian):
 def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: str | None = None,
                            robust_scale: float = 3.0) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Whitened residuals ``(3 P,)`` and their Jacobian ``(3 P, p)`` at ``theta``, using the model's
-    structure.
+    structure (`model_and_jacobian`, then `whitened_linearization`). Equals ``jax.jacfwd(residuals)``
+    (tested)."""
+    model, jacobian, _ = model_and_jacobian(theta, problem, param)
+    return whitened_linearization(problem, model, jacobian, robust, robust_scale)
+
+
+def model_and_jacobian(theta: jnp.ndarray, problem: Problem, param
+                       ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """The exposed model image ``(P, 3)`` at ``theta`` (linear values before the sensor's clipping), its
+    Jacobian ``(P, 3, p)``, and each light's own exposed image at its intensity ``(K, P, 3)`` (the image
+    with light ``k`` switched off is the model minus row ``k``).
 
     The image is ``exposure * (sum_k I_k * c_k + Ia * a)``: ``c_k`` is light ``k``'s image at unit intensity
     (it depends on the light's geometry and the free material parts only), ``a = ka * albedo`` the ambient
     image. So the intensity and ambient columns are those images times ``dI/dtheta`` (closed form, no
     differentiation of the shader), and forward mode runs only over each light's own geometry and the
     material: ``sum_k (g_k + m)`` tangents through one light each, instead of ``p`` through every light.
-    The clipped-reading mean and the robust loss act per residual, so they scale rows. Equals
-    ``jax.jacfwd(residuals)`` (tested).
     """
     free = param.free
     rig, material = param.unpack(theta)
@@ -430,6 +438,7 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
     gbuffer = problem.gbuffer
     model = jnp.zeros_like(problem.observed)
     jacobian = jnp.zeros(problem.observed.shape + (free.size,), problem.observed.dtype)
+    lit = []
 
     def intensity_of(index):
         def intensity(t):
@@ -454,7 +463,8 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
         else:
             image = unit_image(theta)
         intensity_jacobian = jax.jacfwd(intensity_of(index))(theta)  # (3, p)
-        model = model + light.intensity * image
+        lit.append(light.intensity * image)
+        model = model + lit[-1]
         jacobian = jacobian + image[..., None] * intensity_jacobian
     if effects.ambient:
         ambient_image = shade_ambient(gbuffer, AmbientLight(jnp.ones(3, theta.dtype)), material, effects)
@@ -462,11 +472,21 @@ def residuals_and_jacobian(theta: jnp.ndarray, problem: Problem, param, robust: 
         jacobian = jacobian + ambient_image[..., None] * jax.jacfwd(intensity_of(None))(theta)
     if effects.environment is not None:
         model, jacobian = _add_environment(theta, param, gbuffer, effects, model, jacobian)
+    lights = jnp.stack(lit) if lit else jnp.zeros((0,) + model.shape, model.dtype)
+    exposure = problem.exposure
+    return exposure * model, exposure * jacobian, exposure * lights
+
+
+def whitened_linearization(problem: Problem, model: jnp.ndarray, jacobian: jnp.ndarray,
+                           robust: str | None, robust_scale: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Whitened (and optionally robustified) residuals ``(3 P,)`` and Jacobian ``(3 P, p)`` from the exposed
+    model ``(P, 3)`` and its Jacobian ``(P, 3, p)`` (`model_and_jacobian`). The clipped-reading mean and the
+    robust loss act per residual, so they scale rows."""
     # Flat rows from here (pixel-major, RGB minor): the per-residual work is erf-heavy, and XLA's CPU loops
     # vectorize along the last axis (see `whitened`).
     model, jacobian = materialized((model, jacobian), problem.exposure)
-    model = problem.exposure * model.reshape(-1)
-    jacobian = problem.exposure * jacobian.reshape(-1, free.size)
+    model = model.reshape(-1)
+    jacobian = jacobian.reshape(model.shape[0], -1)
     weights = problem.weights.reshape(-1)
     if problem.noise_known:
         model, slope = clipped_normal_mean_and_slope(model, safe_divide(1.0, weights))
