@@ -176,10 +176,16 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray, signed: np.ndarray | 
     # exact coordinate-descent sweeps from there put it back.
     x = jnp.where(jnp.all(jnp.isfinite(x), axis=-1, keepdims=True), x, 0.0)
     system = unit + 1e-6 * eye
-    for _ in range(_NNLS_SWEEPS):
+
+    # The sweeps in a loop, not unrolled (the search calls this at several sites; unrolled, its
+    # n * _NNLS_SWEEPS coordinate steps were ~10% of the engine program's code).
+    def sweep(_, x):  # one pass over the coordinates (n static updates)
         for i in range(n):
             step = (jnp.einsum("...j,...j->...", system[..., i, :], x) - b[..., i]) / system[..., i, i]
             x = x.at[..., i].set(x[..., i] - step if signed[i] else positive_part(x[..., i] - step))
+        return x
+
+    x = jax.lax.fori_loop(0, _NNLS_SWEEPS, sweep, x)
     return jnp.where(signed, x, positive_part(x)) / scale
 
 
