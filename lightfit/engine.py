@@ -650,6 +650,12 @@ def fit_one(member: EngineInput, free: FreeParameters, options: FitOptions) -> E
 @jit(static_argnames=("free", "options"))
 def _fit_program_of_one(member: EngineInput, thresholds: Thresholds, free: FreeParameters,
                         options: FitOptions) -> EngineOutput:
+    return _fit_as_batch_of_one(member, thresholds, free, options)
+
+
+def _fit_as_batch_of_one(member: EngineInput, thresholds: Thresholds, free: FreeParameters,
+                         options: FitOptions) -> EngineOutput:
+    """`fit_member` unbatched, its output given a batch axis of 1 (see `fit_program`)."""
     return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options, thresholds))
 
 
@@ -657,7 +663,7 @@ def _fit_members(members: EngineInput, thresholds: Thresholds, free: FreeParamet
                  options: FitOptions) -> EngineOutput:
     if jax.tree_util.tree_leaves(members)[0].shape[0] == 1:
         member = jax.tree_util.tree_map(lambda x: x[0], members)
-        return jax.tree_util.tree_map(lambda x: x[None], fit_member(member, free, options, thresholds))
+        return _fit_as_batch_of_one(member, thresholds, free, options)
     return jax.vmap(lambda member: fit_member(member, free, options, thresholds))(members)
 
 
