@@ -20,6 +20,7 @@ model).
 
     python benchmarks/recovery.py --count 300 --workers 8 --out benchmarks/results/recovery_cpu
     python benchmarks/recovery.py --count 12 --quick          # a smoke run
+    python benchmarks/recovery.py --indices 9,13,32 --workers 2  # chosen scenes of the same draw
 
 Writes ``<out>.csv`` (one row per scene) and ``<out>.md`` (summary).
 """
@@ -283,6 +284,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recovery_cpu"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: few scenes, no result files")
     parser.add_argument("--shard", default="0/1", metavar="K/N", help="every N-th scene from the K-th")
+    parser.add_argument("--indices", default=None, metavar="I,J,...",
+                        help="only these scenes of the draw (e.g. the ones an earlier run left outside the "
+                             "global basin)")
     parser.add_argument("--rows", type=Path, default=None,
                         help="also append each row as one JSON line to this file as it finishes")
     parser.add_argument("--report-from", type=Path, nargs="+", default=None, metavar="ROWS",
@@ -296,6 +300,9 @@ def main(argv=None) -> int:
         return _report(sorted(rows, key=lambda row: row["index"]), args, dict(wall_s=math.nan), workers=None)
     shard, shards = (int(part) for part in args.shard.split("/"))
     cases = draw_cases(args.count, args.seed, args.size)[shard::shards]
+    if args.indices:
+        wanted = {int(part) for part in args.indices.split(",")}
+        cases = [case for case in cases if case.index in wanted]
     overrides = {key: value for key, value in (("n_starts", args.n_starts),
                                                ("n_candidates", args.n_candidates)) if value is not None}
     # Group by structure so each worker reuses its compiled programs.

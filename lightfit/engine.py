@@ -18,7 +18,11 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    (raster-order neighbours of the same view), which is ~1 for a model that explains the photo up to noise
    and grows with any smooth misfit such as a light in the wrong place. An easy capture therefore costs one
    solve, and a vmapped batch does not wait for the slowest of four starts. (`misfit_ratio` is the one
-   place this decision is made.)
+   place this decision is made.) Then, for a rig with lights of two kinds or more, the **exchange moves**
+   of the best solution (`lightfit.init.exchange_moves`: two lights of different kinds swap places, e.g.
+   a far point light doing a directional light's work and the directional light) are solved, best
+   closed-form cost first; one that lowers the cost becomes the best and its own moves are tried next
+   (`EXCHANGE_TRIES` moves from each solution, at most two solves per light in all).
 3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
    solved again from itself (the same compiled solve).
 4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
@@ -142,7 +146,7 @@ class EngineOutput(eqx.Module):
             sandwich estimate, `sandwich_covariance`); chi2_plain: the same; ndata: residuals that count;
             misfit: the misfit ratio at the solution (see the module docstring).
         status: optimistix result index of the final solve; steps: solver steps over every solve; starts:
-            how many starts were solved.
+            how many starts were solved (exchange moves included).
         lit_fraction: ``(K,)`` per light, the fraction of pixels that face it; chi2_off: ``(K,)`` chi-square
             (no robust loss) with that light switched off.
         finite: residuals and Jacobian finite at the solution.
@@ -547,11 +551,21 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
                       thresholds), weights
 
 
+# The solve loop's phases (`solve_from_starts`).
+_SEARCH, _EXCHANGE, _REWEIGHT, _DONE = range(4)
+# Exchange moves (`lightfit.init.exchange_moves`) solved from one solution before giving up on it, and the
+# relative cost decrease that makes a move's solution the new best (two solves of one basin differ by
+# rounding only).
+EXCHANGE_TRIES = 2
+EXCHANGE_GAIN = 1e-4
+
+
 def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, start_costs: Array,
                       free: FreeParameters, options: FitOptions, thresholds: Thresholds):
-    """The search's solves and the re-weighting (module docstring, steps 2-3) from `select_starts`' ranked
-    starts: the final weights, the solution's parameterization and ``theta``, its status index, the solver
-    steps over every solve and the number of starts solved."""
+    """The search's solves, the exchange moves and the re-weighting (module docstring, steps 2-3) from
+    `select_starts`' ranked starts: the final weights, the solution's parameterization and ``theta``, its
+    status index, the solver steps over every solve and the number of starts solved (exchange moves
+    included)."""
     problem = member.problem
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
@@ -559,12 +573,20 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     def anchor(rig, material):
         return Parameterization.anchored(rig, material, free, problem.length_scale)
 
-    first_param = anchor(_take(rigs, 0), _take(materials, 0))  # a placeholder until the first solve
+    first_rig, first_material = _take(rigs, 0), _take(materials, 0)
+    first_param = anchor(first_rig, first_material)  # a placeholder until the first solve
     dtype = problem.observed.dtype
-    # carry: next start, phase (0 search, 1 re-weighting, 2 done), weights, best (param, theta, cost, misfit,
-    # status), steps so far, starts solved
-    carry = (jnp.array(0), jnp.array(0), problem.weights, first_param, first_param.zeros(),
-             jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0))
+    # Exchange moves exist for rigs with lights of two kinds or more (static). Each solve of one is a start;
+    # at most two per light in all, `EXCHANGE_TRIES` from each solution.
+    pairs = len(initial.exchange_pairs(free.kinds))
+    exchange_budget = 2 * len(free.kinds)
+    no_moves = (jax.tree_util.tree_map(lambda x: jnp.zeros((max(pairs, 1),) + x.shape, x.dtype), first_rig),
+                first_material, jnp.full(max(pairs, 1), jnp.inf, dtype))
+    # carry: next start, phase, weights, best (param, theta, cost, misfit, status), steps so far, starts
+    # solved, exchange moves (rigs, their material, closed-form costs), moves tried from the best, exchanges
+    carry = (jnp.array(0), jnp.array(_SEARCH), problem.weights, first_param, first_param.zeros(),
+             jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0),
+             no_moves, jnp.array(0), jnp.array(0))
 
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
     threshold = thresholds.search_limit(nfree).astype(dtype)
@@ -573,21 +595,32 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     # as a close pair): the first n_starts starts are all solved and the best kept, and the flags judge the
     # split. The reserve (the search's further distinct rigs) is solved only while the fit is not adequate.
     always = options.n_starts if len(free.kinds) > 1 else 1
+    scoring = scoring_subset(problem)
+
+    def moves_from(param, theta):
+        rig, material = param.unpack(theta)
+        moved, costs = initial.exchange_moves(scoring, rig, material, free.ambient)
+        return moved, material, costs
 
     def cond(carry):
-        return carry[1] < 2
+        return carry[1] < _DONE
 
     def body(carry):
         next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status, steps, \
-            solved = carry
-        searching = phase == 0
+            solved, moves, tried, exchanges = carry
+        searching, exchanging = phase == _SEARCH, phase == _EXCHANGE
         best_rig, best_material = best_param.unpack(best_theta)
         start = anchor(_take(rigs, next_start), _take(materials, next_start))
-        param = _tree_select(searching, start, anchor(best_rig, best_material))
+        if pairs:  # else there is no exchange phase
+            moved, moved_material, move_costs = moves
+            move = jnp.argsort(move_costs)[jnp.minimum(tried, pairs - 1)]
+            start = _tree_select(searching, start, anchor(_take(moved, move), moved_material))
+        param = _tree_select(searching | exchanging, start, anchor(best_rig, best_material))
         current = problem.with_weights(weights)
         param, theta, cost, r, status, taken = solve_one(current, param, options)
         misfit = misfit_ratio(current, r, free.size)
-        better = jnp.where(searching, cost < best_cost, jnp.isfinite(cost))
+        better = jnp.where(searching, cost < best_cost,
+                           jnp.where(exchanging, cost < (1 - EXCHANGE_GAIN) * best_cost, jnp.isfinite(cost)))
         best_param, best_theta = _tree_select(better, (param, theta), (best_param, best_theta))
         best_cost, best_misfit, best_status = (jnp.where(better, new, old) for new, old in
                                                ((cost, best_cost), (misfit, best_misfit),
@@ -595,16 +628,28 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
         next_start = next_start + searching
         more = searching & ((best_misfit > threshold) | (next_start < always)) & (next_start < count) \
             & ~jnp.isposinf(start_costs[jnp.minimum(next_start, count - 1)])
-        go_reweight = searching & ~more & reweight
-        phase = jnp.where(more, 0, jnp.where(go_reweight, 1, 2))
+        # Exchange moves from the best solution: on leaving the search, and again whenever one improved it.
+        fresh = (searching & ~more) | (exchanging & better)
+        if pairs:
+            moves = jax.lax.cond(fresh, moves_from, lambda *_: moves, best_param, best_theta)
+        tried = jnp.where(fresh, 0, tried + exchanging)
+        exchanges = exchanges + exchanging
+        exchange = jnp.array(False)
+        if pairs:
+            untried = jnp.sort(moves[2])[jnp.minimum(tried, pairs - 1)]  # the next move's closed-form cost
+            exchange = ((searching & ~more) | exchanging) & (tried < min(EXCHANGE_TRIES, pairs)) \
+                & (exchanges < exchange_budget) & jnp.isfinite(untried)
+        go_reweight = ~(searching & more) & ~exchange & (phase < _REWEIGHT) & reweight
+        phase = jnp.where(searching & more, _SEARCH,
+                          jnp.where(exchange, _EXCHANGE, jnp.where(go_reweight, _REWEIGHT, _DONE)))
         if options.reweight:
             rig, material = best_param.unpack(best_theta)
             reweighted = member.noise.weights_at(problem, rig, material)
             weights = jnp.where(go_reweight, reweighted, weights)
         return (next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status,
-                steps + taken, solved + searching)
+                steps + taken, solved + searching + exchanging, moves, tried, exchanges)
 
-    _, _, weights, param, theta, _, _, status, steps, solved = jax.lax.while_loop(cond, body, carry)
+    _, _, weights, param, theta, _, _, status, steps, solved, *_ = jax.lax.while_loop(cond, body, carry)
     return weights, param, theta, status, steps, solved
 
 

@@ -13,6 +13,8 @@
    clamped), per channel, so each candidate rig is scored exactly by a small least-squares solve,
    non-negative in the intensities (`nonnegative_solve`). Rigs are built light by light (`search_starts`:
    matching pursuit with a beam of distinct basins); the best few start the nonlinear solver.
+4. **Exchange moves.** From a solved rig with lights of different kinds, the rigs with two of them swapped
+   (`exchange_moves`), scored the same way: the engine solves from them (`lightfit.engine`).
 
 Everything here is jit- and vmap-able over a batch of problems; padding rows (``problem.valid`` False) carry
 no weight and are left out of every quantile.
@@ -408,8 +410,65 @@ def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, can
                                   state.images, state.cost))
     _, _, new = jax.lax.fori_loop(0, beam, pick, (costs, jnp.zeros(costs.shape[0], jnp.int32), new))
     return _Beam(*new)
+
 def _take(tree, index):
     return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def exchange_pairs(kinds: tuple[str, ...]) -> tuple[tuple[int, int], ...]:
+    """The pairs ``(i, j)``, ``i < j``, of a rig's lights whose kinds differ: the lights `exchange_moves`
+    swaps (static)."""
+    return tuple((i, j) for i in range(len(kinds)) for j in range(i + 1, len(kinds)) if kinds[i] != kinds[j])
+
+
+def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambient: bool
+                   ) -> tuple[LightRig, jnp.ndarray]:
+    """Starts that exchange the places of two lights of different kinds in a fitted ``rig``: per pair of
+    `exchange_pairs`, the rig with light ``i`` moved to light ``j``'s direction from the object center and
+    ``j`` to ``i``'s, and closed-form intensities of every light (`solve_intensities`). Between two
+    positioned lights the positions are exchanged; a positioned light that takes a directional light's place
+    goes to the rung of `DISTANCE_LADDER` whose closed-form cost is lowest.
+
+    Why: a rig's kinds are known but not which light plays which part, and a fit can settle with the parts
+    dealt wrong: a point or area light run out to a hundred radii does a directional light's work (far
+    lights look parallel) while the directional light, left with no part, sits dim in a corner; or a point
+    and an area light each take the other's place. Each is a local minimum the solver cannot leave (the
+    lights would have to pass through each other), and the search, which places lights on the grid one at a
+    time, does not see it. Exchanging the two is one step to the right basin.
+
+    Returns:
+        the moved rigs stacked ``(M,)`` for the ``M`` pairs, and their closed-form costs ``(M,)``. Jit-able.
+    """
+    dtype = problem.observed.dtype
+    center, ladder = problem.center, jnp.asarray(DISTANCE_LADDER, dtype) * problem.length_scale
+    rungs = len(DISTANCE_LADDER)
+    toward = jnp.stack([unit_direction_toward(light, center) for light in rig.lights])  # (K, 3)
+    distance = jnp.stack([jnp.zeros((), dtype) if light.kind == "directional" else _distance(light, center)
+                          for light in rig.lights])  # (K,) (unused for directional lights)
+    # Every option (pair, rung) as per-light directions and distances, so one vmapped solve scores them all.
+    directions, distances = [], []
+    for i, j in exchange_pairs(rig.kinds):
+        swap = np.arange(len(rig.lights))
+        swap[[i, j]] = j, i
+        moved = (rig.kinds[i] == "directional") | (rig.kinds[j] == "directional")
+        for r in range(rungs):  # between two positioned lights: the exchanged distances at every "rung"
+            directions.append(toward[swap])
+            distances.append(distance[swap].at[np.array([i, j])].set(ladder[r]) if moved else distance[swap])
+    directions, distances = jnp.stack(directions), jnp.stack(distances)  # (M R, K, 3), (M R, K)
+
+    def placed(direction, distance):
+        lights = [place_light(light, direction[k], distance[k], center) for k, light in enumerate(rig.lights)]
+        return solve_intensities(problem, LightRig(lights, rig.ambient, rig.environment), material,
+                                 fit_ambient)
+
+    options, costs = jax.vmap(placed)(directions, distances)
+    best = jnp.arange(0, costs.shape[0], rungs) + jnp.argmin(costs.reshape(-1, rungs), axis=1)  # (M,)
+    return _take(options, best), costs[best]
+
+
+def _distance(light, center: jnp.ndarray) -> jnp.ndarray:
+    """Distance of a positioned light from ``center``."""
+    return jnp.linalg.norm((light.position if isinstance(light, PointLight) else light.center) - center)
 
 
 def _beam_rigs(problem: Problem, template: LightRig, materials: Material, state: _Beam, kinds, distinct_kinds,

@@ -59,7 +59,9 @@ class FitOptions:
         n_starts: starts of the nonlinear solve. The search (`lightfit.init.search_starts`) keeps twice as
             many distinct rigs; the best is solved first, and with several lights the first ``n_starts``;
             the next ones (up to ``2 n_starts``) only while the fit so far is not adequate (its misfit
-            ratio is above ``search_misfit``), so an easy capture costs one solve.
+            ratio is above ``search_misfit``), so an easy capture costs one solve. A rig with lights of
+            two kinds or more then solves up to two exchange moves of its best solution (two lights
+            swapped: `lightfit.init.exchange_moves`); the result's ``starts`` counts those solves too.
         n_candidates: candidate light directions of the search's grid (a Fibonacci set over the camera side;
             point and area lights at every rung of a distance ladder, all crossed with a few shininess
             values); 64 puts a grid direction within ~12 degrees of any light.

@@ -60,7 +60,7 @@ class FitResult:
             or ``None``.
         cost: ``0.5 * chi2``; chi2, reduced_chi2, ndata, nfree: fit statistics.
         status: ``"converged"`` or why not; success: converged with finite values.
-        steps: solver steps of the final solve; starts: how many starts were solved.
+        steps: solver steps of the final solve; starts: how many starts were solved (exchange moves included).
         flags: identifiability warnings in plain words.
         held: parameters held fixed for a gauge or for lack of a term, in words.
         time_s: wall time of the whole fit (rasterization and compilation included).

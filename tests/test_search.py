@@ -5,6 +5,9 @@
   reach the global basin (cost within the 99.9% chi-square quantile of the cost at the true rig);
 * a fit the data contradict is never a success: with a known noise model and too few lights the status
   says ``inadequate`` with the reduced chi-square, ``success`` is false and ``lightfit fit`` exits 1;
+* a rig fitted with the parts of two lights dealt wrong (a far point light doing a directional light's work,
+  the directional light where the point light is) is dealt back by the exchange moves
+  (`lightfit.init.exchange_moves`), which the engine solves from after the search;
 * a small subset of the randomized recovery suite (`benchmarks/recovery.py`; the full run is a benchmark).
 """
 
@@ -14,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -21,7 +25,7 @@ import pytest
 import lightfit as lf
 from lightfit.capture import read_capture
 from lightfit.compiler import jit
-from lightfit.init import nonnegative_solve
+from lightfit.init import DISTANCE_LADDER, exchange_moves, nonnegative_solve, solve_intensities
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 recovery = pytest.importorskip("benchmarks.recovery", reason="benchmarks/ is part of the repository")
@@ -77,6 +81,95 @@ def test_multi_light_fits_reach_the_global_basin(case):
     assert row["success"], row
     assert row["max_angle_deg"] < 2.0, row
     assert row["max_sigma"] < 6.0, row
+
+
+TO_DIRECTIONAL = np.array([-0.45, 0.35, 0.82]) / np.linalg.norm([-0.45, 0.35, 0.82])
+TO_POINT = np.array([0.6, -0.25, 0.76]) / np.linalg.norm([0.6, -0.25, 0.76])
+
+
+@pytest.fixture(scope="module")
+def dealt_wrong(icosphere):
+    """A diffuse unit sphere (40^2, 16-bit linear, shot + read noise) under one directional light and one
+    point light at 3 radii, 80 degrees apart; its problem, free parameters, material and noise, the true
+    rig, and the rig with the parts dealt wrong: the point light 100 radii out toward the directional
+    light, the directional light toward the point light."""
+    from data_synth.noise import apply_noise, decode
+    from lightfit.fitting import prepare
+
+    mesh = icosphere(subdivisions=4)
+    material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
+    ambient = lf.AmbientLight((0.03, 0.03, 0.03))
+    truth = lf.LightRig([lf.DirectionalLight(TO_DIRECTIONAL, (0.6, 0.55, 0.5)),
+                         lf.PointLight(3.0 * TO_POINT, (5.0, 5.0, 5.0))], ambient)
+    wrong = lf.LightRig([lf.DirectionalLight(TO_POINT, (0.5, 0.5, 0.5)),
+                         lf.PointLight(100.0 * TO_DIRECTIONAL, (5000.0, 5000.0, 5000.0))], ambient)
+    camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
+    noise = lf.NoiseModel(gain=2e-4, read_sigma=2e-3, bit_depth=16, srgb=False)
+    clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=truth), camera))
+    photo = decode(apply_noise(clean, noise, np.random.default_rng(3)), noise)
+    effects, free, _ = prepare(mesh, material, kinds=truth.kinds, fit_shininess=False)
+    problem, _ = lf.build_problem(mesh, material, [lf.Observation(camera, np.asarray(photo, np.float32))],
+                                  effects, lf.Sensor(), noise)
+    return problem, free, material, noise, truth, wrong
+
+
+def test_exchange_moves_deal_the_parts_back(dealt_wrong):
+    """The one exchange move of a directional + point rig dealt wrong is the true geometry: each light at the
+    other's direction, the point light at a rung of the distance ladder; its closed-form cost is far below the
+    wrong rig's."""
+    problem, _, material, _, truth, wrong = dealt_wrong
+    moves = jit(exchange_moves, static_argnames="fit_ambient")
+    moved, costs = moves(problem, wrong, material, fit_ambient=True)
+    assert costs.shape == (1,)
+    directional, point = moved.lights[0], moved.lights[1]
+    np.testing.assert_allclose(np.asarray(directional.direction)[0], TO_DIRECTIONAL, atol=1e-5)
+    offset = np.asarray(point.position)[0] - np.asarray(problem.center)
+    radius = float(np.linalg.norm(offset))
+    np.testing.assert_allclose(offset / radius, TO_POINT, atol=1e-5)
+    assert min(abs(radius - rung * float(problem.length_scale)) for rung in DISTANCE_LADDER) < 1e-4
+    score = jit(solve_intensities, static_argnames="fit_ambient")
+    wrong_cost = float(score(problem, wrong, material, fit_ambient=True)[1])
+    true_cost = float(score(problem, truth, material, fit_ambient=True)[1])
+    assert float(costs[0]) < true_cost + 0.25 * (wrong_cost - true_cost), (float(costs[0]), true_cost,
+                                                                          wrong_cost)
+
+
+def test_the_engine_solves_the_exchange_after_the_search(dealt_wrong):
+    """With the dealt-wrong rig as its only start, a plain solve stays in that basin (chi-square far above the
+    true rig's), while the engine's solve loop, which solves the exchange moves after the search's starts,
+    ends at the true lights and counts the exchange's solve as a start."""
+    from lightfit.engine import solve_from_starts, solve_one
+    from lightfit.fitting import engine_input
+    from lightfit.numerics import chi2_quantile_999
+    from lightfit.options import Thresholds
+    from lightfit.params import Parameterization
+
+    problem, free, material, noise, truth, wrong = dealt_wrong
+    options = lf.FitOptions()
+    member = engine_input(problem, free, initial_rig=wrong, noise=noise)
+    one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], (wrong, material))
+    loop = jit(solve_from_starts, static_argnames=("free", "options"))
+    _, param, theta, _, _, solved = loop(member, *one, jnp.zeros(1), free=free, options=options,
+                                         thresholds=Thresholds.of(options, problem.observed.dtype))
+    rig, _ = param.unpack(theta)
+    assert int(solved) >= 2
+    for fitted, true in zip(rig.lights, truth.lights, strict=True):
+        toward = np.asarray(initial_toward(fitted, problem.center))
+        assert np.degrees(np.arccos(np.clip(toward @ initial_toward(true, problem.center), -1, 1))) < 1.0
+
+    plain = jit(solve_one, static_argnames="options")
+    anchored = Parameterization.anchored(wrong, material, free, problem.length_scale)
+    _, _, plain_cost, _, _, _ = plain(problem, anchored, options=options)
+    true_anchor = Parameterization.anchored(truth, material, free, problem.length_scale)
+    _, _, true_cost, _, _, _ = plain(problem, true_anchor, options=options)
+    chi2_limit = float(chi2_quantile_999(free.size))
+    assert 2 * (float(plain_cost) - float(true_cost)) > 10 * chi2_limit, (float(plain_cost), float(true_cost))
+
+
+def initial_toward(light, center):
+    from lightfit.init import unit_direction_toward
+
+    return np.asarray(unit_direction_toward(light, jnp.asarray(center)))
 
 
 def _two_light_capture(tmp_path):
