@@ -434,7 +434,10 @@ def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambi
     lights look parallel) while the directional light, left with no part, sits dim in a corner; or a point
     and an area light each take the other's place. Each is a local minimum the solver cannot leave (the
     lights would have to pass through each other), and the search, which places lights on the grid one at a
-    time, does not see it. Exchanging the two is one step to the right basin.
+    time, does not see it. Exchanging the two is one step to the right basin. Where it falls short: lights
+    of one kind have no parts to exchange; and where the wrong deal also merged two true lights into one
+    (two area lights 15 degrees apart covered by one, the other doing the directional light's work), the
+    exchanged light must also be moved to the merged pair, which takes a search over its place, not a swap.
 
     Returns:
         the moved rigs stacked ``(M,)`` for the ``M`` pairs, and their closed-form costs ``(M,)``. Jit-able.
