@@ -583,10 +583,11 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     no_moves = (jax.tree_util.tree_map(lambda x: jnp.zeros((max(pairs, 1),) + x.shape, x.dtype), first_rig),
                 first_material, jnp.full(max(pairs, 1), jnp.inf, dtype))
     # carry: next start, phase, weights, best (param, theta, cost, misfit, status), steps so far, starts
-    # solved, exchange moves (rigs, their material, closed-form costs), moves tried from the best, exchanges
+    # solved (the search's ``next_start`` and the exchanges), exchange moves (rigs, their material,
+    # closed-form costs; best first), moves tried from the best
     carry = (jnp.array(0), jnp.array(_SEARCH), problem.weights, first_param, first_param.zeros(),
              jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0),
-             no_moves, jnp.array(0), jnp.array(0))
+             no_moves, jnp.array(0))
 
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
     threshold = thresholds.search_limit(nfree).astype(dtype)
@@ -597,24 +598,25 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     always = options.n_starts if len(free.kinds) > 1 else 1
     scoring = scoring_subset(problem)
 
-    def moves_from(param, theta):
+    def moves_from(param, theta):  # best closed-form cost first
         rig, material = param.unpack(theta)
         moved, costs = initial.exchange_moves(scoring, rig, material, free.ambient)
-        return moved, material, costs
+        order = jnp.argsort(costs)
+        return _take(moved, order), material, costs[order]
 
     def cond(carry):
         return carry[1] < _DONE
 
     def body(carry):
         next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status, steps, \
-            solved, moves, tried, exchanges = carry
+            solved, moves, tried = carry
         searching, exchanging = phase == _SEARCH, phase == _EXCHANGE
         best_rig, best_material = best_param.unpack(best_theta)
         start = anchor(_take(rigs, next_start), _take(materials, next_start))
         if pairs:  # else there is no exchange phase
-            moved, moved_material, move_costs = moves
-            move = jnp.argsort(move_costs)[jnp.minimum(tried, pairs - 1)]
-            start = _tree_select(searching, start, anchor(_take(moved, move), moved_material))
+            moved, moved_material, _ = moves
+            start = _tree_select(searching, start,
+                                 anchor(_take(moved, jnp.minimum(tried, pairs - 1)), moved_material))
         param = _tree_select(searching | exchanging, start, anchor(best_rig, best_material))
         current = problem.with_weights(weights)
         param, theta, cost, r, status, taken = solve_one(current, param, options)
@@ -633,12 +635,12 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
         if pairs:
             moves = jax.lax.cond(fresh, moves_from, lambda *_: moves, best_param, best_theta)
         tried = jnp.where(fresh, 0, tried + exchanging)
-        exchanges = exchanges + exchanging
+        solved = solved + searching + exchanging
         exchange = jnp.array(False)
         if pairs:
-            untried = jnp.sort(moves[2])[jnp.minimum(tried, pairs - 1)]  # the next move's closed-form cost
+            untried = moves[2][jnp.minimum(tried, pairs - 1)]  # the next move's closed-form cost
             exchange = ((searching & ~more) | exchanging) & (tried < min(EXCHANGE_TRIES, pairs)) \
-                & (exchanges < exchange_budget) & jnp.isfinite(untried)
+                & (solved - next_start < exchange_budget) & jnp.isfinite(untried)
         go_reweight = ~(searching & more) & ~exchange & (phase < _REWEIGHT) & reweight
         phase = jnp.where(searching & more, _SEARCH,
                           jnp.where(exchange, _EXCHANGE, jnp.where(go_reweight, _REWEIGHT, _DONE)))
@@ -647,7 +649,7 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
             reweighted = member.noise.weights_at(problem, rig, material)
             weights = jnp.where(go_reweight, reweighted, weights)
         return (next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status,
-                steps + taken, solved + searching + exchanging, moves, tried, exchanges)
+                steps + taken, solved, moves, tried)
 
     _, _, weights, param, theta, _, _, status, steps, solved, *_ = jax.lax.while_loop(cond, body, carry)
     return weights, param, theta, status, steps, solved

@@ -444,20 +444,24 @@ def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambi
     """
     dtype = problem.observed.dtype
     center, ladder = problem.center, jnp.asarray(DISTANCE_LADDER, dtype) * problem.length_scale
-    rungs = len(DISTANCE_LADDER)
     toward = jnp.stack([unit_direction_toward(light, center) for light in rig.lights])  # (K, 3)
     distance = jnp.stack([jnp.zeros((), dtype) if light.kind == "directional" else _distance(light, center)
                           for light in rig.lights])  # (K,) (unused for directional lights)
-    # Every option (pair, rung) as per-light directions and distances, so one vmapped solve scores them all.
-    directions, distances = [], []
+    # Every option (pair, rung) as per-light directions and distances, so one vmapped solve scores them all:
+    # a positioned light that takes a directional light's place at each rung, two positioned lights once.
+    directions, distances, first = [], [], []
     for i, j in exchange_pairs(rig.kinds):
         swap = np.arange(len(rig.lights))
         swap[[i, j]] = j, i
-        moved = (rig.kinds[i] == "directional") | (rig.kinds[j] == "directional")
-        for r in range(rungs):  # between two positioned lights: the exchanged distances at every "rung"
+        first.append(len(directions))
+        if "directional" in (rig.kinds[i], rig.kinds[j]):
+            for r in range(len(DISTANCE_LADDER)):
+                directions.append(toward[swap])
+                distances.append(distance[swap].at[np.array([i, j])].set(ladder[r]))
+        else:
             directions.append(toward[swap])
-            distances.append(distance[swap].at[np.array([i, j])].set(ladder[r]) if moved else distance[swap])
-    directions, distances = jnp.stack(directions), jnp.stack(distances)  # (M R, K, 3), (M R, K)
+            distances.append(distance[swap])
+    directions, distances = jnp.stack(directions), jnp.stack(distances)  # (options, K, 3), (options, K)
 
     def placed(direction, distance):
         lights = [place_light(light, direction[k], distance[k], center) for k, light in enumerate(rig.lights)]
@@ -465,7 +469,9 @@ def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambi
                                  fit_ambient)
 
     options, costs = jax.vmap(placed)(directions, distances)
-    best = jnp.arange(0, costs.shape[0], rungs) + jnp.argmin(costs.reshape(-1, rungs), axis=1)  # (M,)
+    bounds = first + [costs.shape[0]]
+    best = jnp.stack([start + jnp.argmin(costs[start:end])
+                      for start, end in zip(bounds[:-1], bounds[1:], strict=True)])
     return _take(options, best), costs[best]
 
 
