@@ -74,7 +74,7 @@ settings.load_profile("lightfit")
 # JAX/XLA version and the flags, so a hit is the same executable a compilation would give. It must be
 # configured before the first compilation of the process (JAX decides once whether to use it), so here, at
 # import. The lightfit command's own cache setting (`lightfit.cache`) stays off: in-process CLI tests leave
-# no global JAX setting behind and write nothing under ~/.cache; tests/test_engine.py checks the command's
+# no global JAX setting behind and write nothing under ~/.cache; tests/test_cli.py checks the command's
 # cache in subprocesses with folders of their own.
 CACHE_ENV = "LIGHTFIT_TEST_JAX_CACHE"
 os.environ["LIGHTFIT_CACHE_DIR"] = "off"

@@ -36,8 +36,9 @@ SIZE = 48
 # ----------------------------------------------------------------------------------------------- helpers
 
 
-def _python_m_lightfit(*args: str, cwd: Path = REPO, **kwargs):
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def _python_m_lightfit(*args: str, cwd: Path = REPO, env: dict | None = None, **kwargs):
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               **(env or {}))
     return subprocess.Popen([sys.executable, "-m", "lightfit", *args], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 
@@ -48,14 +49,36 @@ def _run(*args: str, cwd: Path = REPO, timeout: float = 240) -> subprocess.Compl
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
+@dataclasses.dataclass
+class ReadmeRun:
+    """The README's first command running in the background; `finished` waits for it (once)."""
+
+    process: subprocess.Popen
+    out: Path
+    cache: Path
+    _done: subprocess.CompletedProcess | None = None
+
+    def finished(self, timeout: float = 300) -> subprocess.CompletedProcess:
+        if self._done is None:
+            stdout, stderr = self.process.communicate(timeout=timeout)
+            self._done = subprocess.CompletedProcess(self.process.args, self.process.returncode,
+                                                     stdout, stderr)
+        return self._done
+
+
 @pytest.fixture(scope="module")
 def readme_command(tmp_path_factory):
     """The README's first command, started in the background as soon as the first test needs a capture (it
-    compiles in its own process while the in-process tests run);
-    `test_readme_first_command_recovers_the_truth` waits for it and checks the outcome."""
-    out = tmp_path_factory.mktemp("readme") / "lightfit-out"
-    process = _python_m_lightfit("fit", "examples/sphere_1light", "--out", str(out))
-    yield process, out
+    compiles in its own process while the in-process tests run), with the command's persistent compilation
+    cache in a fresh folder of its own (``$LIGHTFIT_CACHE_DIR``: the suite turns the command's cache off
+    elsewhere). `test_readme_first_command_recovers_the_truth` checks the outcome and
+    `test_command_persistent_cache_serves_a_fresh_process` the folder it filled."""
+    root = tmp_path_factory.mktemp("readme")
+    out, cache = root / "lightfit-out", root / "cache"
+    process = _python_m_lightfit("fit", "examples/sphere_1light", "--out", str(out),
+                                 env={"LIGHTFIT_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu"})
+    run = ReadmeRun(process, out, cache)
+    yield run
     if process.poll() is None:
         process.kill()
         process.communicate()
@@ -615,9 +638,9 @@ def test_readme_first_command_recovers_the_truth(readme_command):
     fit must find the direction within 1 degree, the intensities within 3 % and the shininess within 4 of its
     reported standard errors (32.14 +- 0.26 when written), and write both pictures.
     """
-    process, out = readme_command
-    stdout, stderr = process.communicate(timeout=300)
-    assert process.returncode == 0, stderr
+    done, out = readme_command.finished(), readme_command.out
+    stdout, stderr = done.stdout, done.stderr
+    assert done.returncode == 0, stderr
     assert "Traceback" not in stderr and "[[Fit Statistics]]" in stdout and "summary:" in stdout
     folder = out / "sphere_1light"
     for name in ("fit.png", "convergence.png"):
@@ -634,6 +657,44 @@ def test_readme_first_command_recovers_the_truth(readme_command):
     assert "shininess" in result["material"]["fitted"] and 0 < shininess_std < 1.0
     assert abs(shininess - float(truth.material.shininess)) < 4 * shininess_std, (shininess, shininess_std)
     assert "vs truth: direction error" in (folder / "report.txt").read_text()
+
+
+CACHE_SCRIPT = """
+import json, sys
+import jax
+events = {"hits": 0, "compiled": []}
+jax.monitoring.register_event_listener(
+    lambda event, **kw: events.__setitem__("hits",
+                                           events["hits"] + (event == "/jax/compilation_cache/cache_hits")))
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: events["compiled"].append(kw.get("fun_name", "?"))
+    if event == "/jax/core/compile/backend_compile_duration" else None)
+from lightfit.cli import main
+status = main(["fit", sys.argv[1], "--out", sys.argv[2], "--cache-dir", sys.argv[3]])
+with open(sys.argv[4], "w") as events_file:
+    json.dump(dict(events, status=status), events_file)
+"""
+
+
+def test_command_persistent_cache_serves_a_fresh_process(readme_command, tmp_path):
+    """``lightfit fit`` keeps compiled programs in its cache folder: after the README's command filled a fresh
+    one (named by ``$LIGHTFIT_CACHE_DIR``), a second, fresh process running the same fit with the same
+    folder (``--cache-dir``) loads every program it needs, the fit program included, from it instead of
+    compiling."""
+    assert readme_command.finished().returncode == 0, readme_command.finished().stderr[-3000:]
+    assert any(readme_command.cache.iterdir())
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               JAX_PLATFORMS="cpu")
+    events = tmp_path / "events.json"
+    completed = subprocess.run([sys.executable, "-c", CACHE_SCRIPT, str(EXAMPLE), str(tmp_path / "out"),
+                                str(readme_command.cache), str(events)],
+                               env=env, capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    run = json.loads(events.read_text())
+    assert run["status"] == 0
+    # XLA's compile event fires for every program a process needs, cache hit or not.
+    assert any("fit_program" in name for name in run["compiled"]), run
+    assert run["hits"] >= len(run["compiled"]), run  # all from disk
 
 
 def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsys):
