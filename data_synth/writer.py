@@ -119,18 +119,30 @@ def _gbuffer(mesh: Mesh, camera: Camera, rig: LightRig, effects: Effects):
     return gbuffer
 
 
+def gbuffers_for(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
+                 shading: str = "pixel", specular_model: str = "phong", shadows: bool | None = None) -> list:
+    """Each camera's G-buffer, with the rig's visibility when the effects call for cast shadows. The
+    visibility depends on the lights' geometry only, so the G-buffers serve the rig at any intensity
+    (`normalize_brightness`, then `render_clean` of the rescaled rig: the shadow rays are cast once)."""
+    effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model, shadows)
+    return [_gbuffer(mesh, camera, rig, effects) for camera in cameras]
+
+
 def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
                          exposure: float = 1.0, peak: float | None = None, clip_fraction: float | None = None,
                          shading: str = "pixel", specular_model: str = "phong",
-                         shadows: bool | None = None) -> LightRig:
+                         shadows: bool | None = None, gbuffers: Sequence | None = None) -> LightRig:
     """Scale every intensity of ``rig`` so that the brightest covered pixel of all views reaches ``peak`` (of
-    full scale, after exposure), or so that a fraction ``clip_fraction`` of the covered pixels is clipped."""
+    full scale, after exposure), or so that a fraction ``clip_fraction`` of the covered pixels is clipped.
+    ``gbuffers``: the cameras' `gbuffers_for` this mesh, rig geometry and effects (default: made here)."""
     if (peak is None) == (clip_fraction is None):
         raise ValueError("normalize_brightness: give exactly one of peak and clip_fraction")
     effects = _effects(Scene(mesh, material, rig=rig), shading, specular_model, shadows)
+    if gbuffers is None:
+        gbuffers = gbuffers_for(mesh, cameras, rig, material, shading=shading, specular_model=specular_model,
+                                shadows=shadows)
     values = []
-    for camera in cameras:
-        gbuffer = _gbuffer(mesh, camera, rig, effects)
+    for gbuffer in gbuffers:
         radiance = np.asarray(shade(gbuffer, rig, material, effects), np.float64) * exposure
         values.append(radiance.max(axis=2)[np.asarray(gbuffer.mask)])
     values = np.concatenate(values)
@@ -144,17 +156,21 @@ def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, m
 
 def render_clean(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, material: Material, *,
                  exposure: float = 1.0, shading: str = "pixel", specular_model: str = "phong",
-                 shadows: bool | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+                 shadows: bool | None = None, gbuffers: Sequence | None = None
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Noiseless exposed linear images ``(H, W, 3)`` float32 (clipped at 1) and coverage masks, per camera.
 
     ``shadows``: render cast shadows (default: when the mesh calls for them, `lightfit.effects.shadows_for`).
+    ``gbuffers``: the cameras' `gbuffers_for` this mesh, rig geometry and effects (default: made here).
     """
     scene = Scene(mesh, material, rig=rig)
     effects = _effects(scene, shading, specular_model, shadows)
     sensor = Sensor(exposure=exposure, srgb=False)
+    if gbuffers is None:
+        gbuffers = gbuffers_for(mesh, cameras, rig, material, shading=shading, specular_model=specular_model,
+                                shadows=shadows)
     images, coverage = [], []
-    for camera in cameras:
-        gbuffer = _gbuffer(mesh, camera, rig, effects)
+    for gbuffer in gbuffers:
         images.append(np.asarray(render_gbuffer(gbuffer, rig, material, sensor, effects), np.float32))
         coverage.append(np.asarray(gbuffer.mask))
     return images, coverage
@@ -191,12 +207,14 @@ def synthesize(geometry: SceneGeometry, cameras: Sequence[Camera], rig: LightRig
     model_samples = [light.samples_per_side if light.kind == "area" else None
                      for light in with_area_samples(rig, vertices).lights]
     rig = with_area_samples(rig, vertices, tolerance=TRUTH_AREA_TOLERANCE)
+    looks = dict(shading=shading, specular_model=specular_model, shadows=shadows)
+    gbuffers = gbuffers_for(mesh, cameras, rig, material, **looks)  # rasterized and shadow-traced once
     if peak is not None or clip_fraction is not None:
-        rig = normalize_brightness(mesh, cameras, rig, material, exposure=exposure,
-                                   peak=peak, clip_fraction=None if peak is not None else clip_fraction,
-                                   shading=shading, specular_model=specular_model, shadows=shadows)
-    clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, shading=shading,
-                                   specular_model=specular_model, shadows=shadows)
+        rig = normalize_brightness(mesh, cameras, rig, material, exposure=exposure, peak=peak,
+                                   clip_fraction=None if peak is not None else clip_fraction,
+                                   gbuffers=gbuffers, **looks)
+    clean, coverage = render_clean(mesh, cameras, rig, material, exposure=exposure, gbuffers=gbuffers,
+                                   **looks)
     extra = dict(extra or {})
     if any(n is not None for n in model_samples):  # the grid the photos were rendered with, per light
         extra["render_area_samples"] = [light.samples_per_side if light.kind == "area" else None
