@@ -158,6 +158,29 @@ def _with_shadows(problem, mesh, rig):
     return eqx.tree_at(lambda p: p.gbuffer, problem, gbuffer)
 
 
+@functools.cache
+def _chi2_program():
+    import jax.numpy as jnp
+
+    from lightfit.compiler import jit
+    from lightfit.params import SOLUTION_INTENSITY_FLOOR, Parameterization
+    from lightfit.problem import model_values, whitened
+
+    @functools.partial(jit, static_argnames="free")
+    def chi2_at(problem, free, rig, material):
+        param = Parameterization.anchored(rig, material, free, problem.length_scale, SOLUTION_INTENSITY_FLOOR)
+        rig, material = param.unpack(param.zeros())  # as `lightfit.uncertainty.assess` anchors a solution
+        return jnp.sum(whitened(problem, model_values(problem, rig, material), None, 0.0) ** 2)
+
+    return chi2_at
+
+
+def _chi2_at(problem, free, rig, material) -> float:
+    """The plain chi-square of ``rig``/``material`` on ``problem`` (the weights it carries): the chi2 that
+    `lightfit.uncertainty.assess` reports, without compiling its Jacobian and covariance."""
+    return float(_chi2_program()(problem, free, rig, material))
+
+
 def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool = False) -> dict:
     """Render, fit and score one case; returns one CSV row. ``fit_s`` is the first fit (compilation
     included); with ``steady`` the same fit is run again and timed as ``steady_fit_s`` (compiled)."""
@@ -168,7 +191,6 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     from lightfit.engine import NoiseParameters
     from lightfit.fitting import fit_shadowed, prepare
     from lightfit.numerics import chi2_quantile_999
-    from lightfit.uncertainty import assess
 
     synth = build(_spec(case))
     top = float(2 ** case.bits - 1)
@@ -198,10 +220,9 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     truth_problem = _with_shadows(problem, synth.mesh, truth_rig)
     weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(truth_problem, truth_rig,
                                                                                   truth_material)
-    quiet = dict(options=options, status_index=0, steps=0, starts=0, start_time=time.perf_counter())
-    chi2_true = assess(truth_problem.with_weights(weights), free, truth_rig, truth_material, **quiet).chi2
-    chi2_fit = assess(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free, result.rig,
-                      result.material, **quiet).chi2
+    chi2_true = float(_chi2_at(truth_problem.with_weights(weights), free, truth_rig, truth_material))
+    chi2_fit = float(_chi2_at(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free,
+                              result.rig, result.material))
     p = len(result.names)
     threshold = float(chi2_quantile_999(p))
     global_basin = bool(chi2_fit - chi2_true <= threshold)
