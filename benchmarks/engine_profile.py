@@ -80,7 +80,7 @@ def profile(size: int, repeats: int, log) -> None:
     material0 = jax.tree_util.tree_map(lambda x: x[0, 0], materials)
     param = Parameterization.anchored(rig0, material0, free, problem.length_scale)
 
-    solve = jax.jit(jax.vmap(lambda pr, pa: E.solve_one(pr, pa, options)[2:]))
+    solve = jax.jit(jax.vmap(lambda pr, pa: E.solve_one(pr, pa, options)[2:6]))
     first, steady, (cost, _, status, steps) = timed(lambda: solve(batch1(problem), batch1(param)), repeats)
     steps = int(np.asarray(steps)[0])
     rows.append((f"solve_one from best start (B=1): {steps} steps", first, steady))

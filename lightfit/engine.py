@@ -27,8 +27,9 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    solved again from itself (the same compiled solve).
 4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
    SVD), natural units, each light's lit fraction and the chi-square with each light switched off; the cost
-   after each step of the final solve when ``record_history`` is set (the same solver stepped from the same
-   anchor).
+   after each step of the final solve (the default solver keeps it as it steps, `records_history`, so a fit
+   with ``record_history`` runs the same program as one without; optimistix's solvers are stepped again
+   from the same anchor when ``record_history`` is set).
 
 The host (`lightfit.fitting`) only pads, groups and stacks problems, and turns `EngineOutput` into words
 (`lightfit.uncertainty.result_from_output`). Static structure (light kinds, effects, free parameters,
@@ -244,15 +245,27 @@ class StructuredLinearization(eqx.Module):
 
 
 def engine_solver(options: FitOptions, dtype):
-    """The optimistix solver of ``options`` (`FitOptions.make_solver`), given the structured Jacobian."""
-    return options.make_solver(dtype, linearize=StructuredLinearization(options.robust, options.robust_scale))
+    """The optimistix solver of ``options`` (`FitOptions.make_solver`), given the structured Jacobian; the
+    default solver keeps the cost after each of its steps (`records_history`)."""
+    return options.make_solver(dtype, linearize=StructuredLinearization(options.robust, options.robust_scale),
+                               history_length=options.max_steps + EVALUATION_STEPS)
+
+
+def records_history(options: FitOptions, dtype) -> bool:
+    """Whether the engine's solver keeps its own convergence history (`NormalLevenbergMarquardt`, the
+    default): every solve then returns the cost after each step, the fit returns the final solve's, and
+    ``record_history`` is no part of the compiled program (a fit with plots and one without share it).
+    Optimistix's solvers keep none: with ``record_history`` the final solve is stepped again to record it
+    (`_stepped_history`)."""
+    return isinstance(engine_solver(options, dtype), NormalLevenbergMarquardt)
 
 
 def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
     """One nonlinear solve from ``param``'s anchor: the parameterization (Jacobi-scaled, unless the solver
     scales the columns itself, as `NormalLevenbergMarquardt` does), ``theta`` in its coordinates, the cost
-    ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status index and the step
-    count."""
+    ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status index, the step
+    count, and the convergence history: ``(costs (max_steps + 1,), count)`` when the solver keeps one
+    (`records_history`), else ``(costs (1,) NaN, 0)``."""
     solver = engine_solver(options, problem.observed.dtype)
     if not isinstance(solver, NormalLevenbergMarquardt):
         param = jacobi_scaled(problem, param, options)
@@ -267,7 +280,17 @@ def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
     cost = 0.5 * jnp.sum(r ** 2)
     cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
     steps = jnp.maximum(solution.stats["num_steps"] - evaluation, 0)
-    return param, theta, cost, r, status_index(solution.result), steps
+    if isinstance(solver, NormalLevenbergMarquardt):
+        history = (solution.state.costs, solution.state.recorded)
+    else:
+        history = _empty_history(options, problem.observed.dtype)
+    return param, theta, cost, r, status_index(solution.result), steps, history
+
+
+def _empty_history(options: FitOptions, dtype) -> tuple[Array, Array]:
+    """A history of no steps, shaped as `solve_one` returns one."""
+    length = options.max_steps + EVALUATION_STEPS if records_history(options, dtype) else 1
+    return jnp.full(length, jnp.nan, dtype), jnp.array(0)
 
 
 def _evaluation_steps(solver) -> int:
@@ -281,8 +304,8 @@ def _evaluation_steps(solver) -> int:
 def solve_starts(problem: Problem, params: Parameterization, options: FitOptions):
     """Solve one problem from a batch of anchors (leading axis of ``params``): the scaled parameterizations,
     ``theta``, cost, status index and steps per start. The solve alone (benchmarks, tests)."""
-    param, theta, cost, _, status, steps = jax.vmap(solve_one,
-                                                    in_axes=(None, 0, None))(problem, params, options)
+    param, theta, cost, _, status, steps, _ = jax.vmap(solve_one,
+                                                       in_axes=(None, 0, None))(problem, params, options)
     return param, theta, cost, status, steps
 
 
@@ -290,8 +313,8 @@ def solve_starts(problem: Problem, params: Parameterization, options: FitOptions
 def solve_many(problems: Problem, params: Parameterization, options: FitOptions):
     """Independent solves of a stacked batch of problems, each from its own anchor (leading axes): the
     scaled parameterization, ``theta``, cost, status index and steps per member."""
-    param, theta, cost, _, status, steps = jax.vmap(solve_one,
-                                                    in_axes=(0, 0, None))(problems, params, options)
+    param, theta, cost, _, status, steps, _ = jax.vmap(solve_one,
+                                                       in_axes=(0, 0, None))(problems, params, options)
     return param, theta, cost, status, steps
 
 
@@ -314,29 +337,25 @@ def misfit_ratio(problem: Problem, r: jnp.ndarray, num_parameters: int) -> jnp.n
 
 
 def _stepped_history(problem: Problem, param: Parameterization, options: FitOptions) -> tuple:
-    """Cost after each step of the solver from ``param``'s anchor (already Jacobi-scaled), stepped with the
-    solver's own ``init``/``step``/``terminate`` as optimistix iterates: ``(max_steps + 1,)`` costs (the
-    start's first, NaN after the last step) and their count."""
+    """Cost after each step of an optimistix solver (one that keeps no history, `records_history`) from
+    ``param``'s anchor (already Jacobi-scaled), stepped with the solver's own ``init``/``step``/``terminate``
+    as optimistix iterates: ``(max_steps + 1,)`` costs (the start's first, NaN after the last step) and
+    their count."""
     solver = engine_solver(options, problem.observed.dtype)
     residual_fn = solver_residuals(options)
     args = (problem, param)
-    evaluation = _evaluation_steps(solver)
 
     def fn(y, a):
         return residual_fn(y, a), None
 
-    def cost(y, state):
-        if isinstance(solver, NormalLevenbergMarquardt):  # its residuals at y: no second evaluation
-            return 0.5 * jnp.sum(state.residual ** 2)
+    def cost(y):
         return 0.5 * jnp.sum(residuals(y, (problem, param, options.robust, options.robust_scale)) ** 2)
 
     y0 = param.zeros()
     f_struct = jax.ShapeDtypeStruct((problem.num_pixels * 3,), problem.observed.dtype)
     state = solver.init(fn, y0, args, {}, f_struct, None, frozenset())
     dynamic, static = eqx.partition(state, eqx.is_array)
-    history = jnp.full(options.max_steps + 1, jnp.nan, problem.observed.dtype)
-    if not evaluation:  # the start's cost, which the default solver's first step records
-        history = history.at[0].set(cost(y0, state))
+    history = jnp.full(options.max_steps + 1, jnp.nan, problem.observed.dtype).at[0].set(cost(y0))
     done0, _ = solver.terminate(fn, y0, args, {}, state, frozenset())
 
     def cond(carry):
@@ -348,11 +367,10 @@ def _stepped_history(problem: Problem, param: Parameterization, options: FitOpti
         state = eqx.combine(static, dynamic)
         y, state, _ = solver.step(fn, y, args, {}, state, frozenset())
         done, _ = solver.terminate(fn, y, args, {}, state, frozenset())
-        history = history.at[count].set(cost(y, state))
+        history = history.at[count].set(cost(y))
         return y, eqx.partition(state, eqx.is_array)[0], count + 1, done, history
 
-    _, _, count, _, history = jax.lax.while_loop(cond, body, (y0, dynamic, jnp.array(1 - evaluation), done0,
-                                                              history))
+    _, _, count, _, history = jax.lax.while_loop(cond, body, (y0, dynamic, jnp.array(1), done0, history))
     return history, count
 
 
@@ -545,10 +563,11 @@ def _fit_core(member: EngineInput, free: FreeParameters, options: FitOptions,
               thresholds: Thresholds) -> tuple[EngineOutput, Array]:
     """`fit_member` and the weights its final solve used."""
     rigs, materials, start_costs = select_starts(member, free, options)
-    weights, param, theta, status, steps, solved = solve_from_starts(member, rigs, materials, start_costs,
-                                                                     free, options, thresholds)
+    weights, param, theta, status, steps, solved, history = solve_from_starts(member, rigs, materials,
+                                                                              start_costs, free, options,
+                                                                              thresholds)
     return assess_fit(member, weights, param, theta, status, steps, solved, start_costs, free, options,
-                      thresholds), weights
+                      thresholds, history), weights
 
 
 # The solve loop's phases (`solve_from_starts`).
@@ -564,8 +583,8 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
                       free: FreeParameters, options: FitOptions, thresholds: Thresholds):
     """The search's solves, the exchange moves and the re-weighting (module docstring, steps 2-3) from
     `select_starts`' ranked starts: the final weights, the solution's parameterization and ``theta``, its
-    status index, the solver steps over every solve and the number of starts solved (exchange moves
-    included)."""
+    status index, the solver steps over every solve, the number of starts solved (exchange moves
+    included) and the solution's solve's history (`solve_one`)."""
     problem = member.problem
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
@@ -582,12 +601,13 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     exchange_budget = 2 * len(free.kinds)
     no_moves = (jax.tree_util.tree_map(lambda x: jnp.zeros((max(pairs, 1),) + x.shape, x.dtype), first_rig),
                 first_material, jnp.full(max(pairs, 1), jnp.inf, dtype))
-    # carry: next start, phase, weights, best (param, theta, cost, misfit, status), steps so far, starts
-    # solved (the search's ``next_start`` and the exchanges), exchange moves (rigs, their material,
+    # carry: next start, phase, weights, best (param, theta, cost, misfit, status, history), steps so far,
+    # starts solved (the search's ``next_start`` and the exchanges), exchange moves (rigs, their material,
     # closed-form costs; best first), moves tried from the best
+    no_history = _empty_history(options, dtype)
     carry = (jnp.array(0), jnp.array(_SEARCH), problem.weights, first_param, first_param.zeros(),
-             jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), jnp.array(0), jnp.array(0),
-             no_moves, jnp.array(0))
+             jnp.array(jnp.inf, dtype), jnp.array(jnp.inf, dtype), jnp.array(0), no_history, jnp.array(0),
+             jnp.array(0), no_moves, jnp.array(0))
 
     nfree = jnp.maximum(3 * jnp.sum(problem.valid) - free.size, 1).astype(dtype)
     threshold = thresholds.search_limit(nfree).astype(dtype)
@@ -608,8 +628,8 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
         return carry[1] < _DONE
 
     def body(carry):
-        next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status, steps, \
-            solved, moves, tried = carry
+        next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status, \
+            best_history, steps, solved, moves, tried = carry
         searching, exchanging = phase == _SEARCH, phase == _EXCHANGE
         best_rig, best_material = best_param.unpack(best_theta)
         start = anchor(_take(rigs, next_start), _take(materials, next_start))
@@ -619,11 +639,12 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
                                  anchor(_take(moved, jnp.minimum(tried, pairs - 1)), moved_material))
         param = _tree_select(searching | exchanging, start, anchor(best_rig, best_material))
         current = problem.with_weights(weights)
-        param, theta, cost, r, status, taken = solve_one(current, param, options)
+        param, theta, cost, r, status, taken, history = solve_one(current, param, options)
         misfit = misfit_ratio(current, r, free.size)
         better = jnp.where(searching, cost < best_cost,
                            jnp.where(exchanging, cost < (1 - EXCHANGE_GAIN) * best_cost, jnp.isfinite(cost)))
-        best_param, best_theta = _tree_select(better, (param, theta), (best_param, best_theta))
+        best_param, best_theta, best_history = _tree_select(better, (param, theta, history),
+                                                            (best_param, best_theta, best_history))
         best_cost, best_misfit, best_status = (jnp.where(better, new, old) for new, old in
                                                ((cost, best_cost), (misfit, best_misfit),
                                                 (status, best_status)))
@@ -649,34 +670,33 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
             reweighted = member.noise.weights_at(problem, rig, material)
             weights = jnp.where(go_reweight, reweighted, weights)
         return (next_start, phase, weights, best_param, best_theta, best_cost, best_misfit, best_status,
-                steps + taken, solved, moves, tried)
+                best_history, steps + taken, solved, moves, tried)
 
-    _, _, weights, param, theta, _, _, status, steps, solved, *_ = jax.lax.while_loop(cond, body, carry)
-    return weights, param, theta, status, steps, solved
+    _, _, weights, param, theta, _, _, status, history, steps, solved, *_ = jax.lax.while_loop(cond, body,
+                                                                                                carry)
+    return weights, param, theta, status, steps, solved, history
 
 
 def assess_fit(member: EngineInput, weights: Array, param: Parameterization, theta: Array, status: Array,
                steps: Array, solved: Array, start_costs: Array, free: FreeParameters, options: FitOptions,
-               thresholds: Thresholds) -> EngineOutput:
+               thresholds: Thresholds, history: tuple[Array, Array]) -> EngineOutput:
     """The `EngineOutput` of the solution ``param``/``theta`` fitted with ``weights`` (module docstring,
-    step 4)."""
+    step 4); ``history``: its solve's (`solve_one`), or none when the solver keeps none."""
     problem = member.problem
-    dtype = problem.observed.dtype
     final = problem.with_weights(weights)
     rig, material = param.unpack(theta)
     numbers = assess_solution(final, free, rig, material, options)
     numbers.update(verdict(member, free, rig, material, numbers, start_costs, options, thresholds))
-    if options.record_history:
+    history, length = history
+    if options.record_history and not records_history(options, problem.observed.dtype):
         history, length = _stepped_history(final, param, options)
-    else:
-        history, length = jnp.full(1, jnp.nan, dtype), jnp.array(0)
     return EngineOutput(**numbers, status=status, steps=steps, starts=solved, start_costs=start_costs,
                         history=history, history_length=length, theta=theta, param=param)
 
 
 def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
     """The compiled program: fit every member of a stacked batch (leading axis, vmapped) and return the
-    stacked `EngineOutput`. Its key is ``free`` and ``options.program_key()``, with the shapes; the
+    stacked `EngineOutput`. Its key is ``free`` and `_program_key` of the options, with the shapes; the
     acceptance levels are inputs (`Thresholds`), so fits that differ only in them share the program.
 
     A batch of one is `fit_member` of that member, unbatched (the same function, without ``vmap``): under
@@ -684,14 +704,21 @@ def fit_program(members: EngineInput, free: FreeParameters, options: FitOptions)
     CPU fusion loses the boundary that keeps the shading from being recomputed inside each loop of the
     residuals (`lightfit.problem.materialized`)."""
     thresholds = Thresholds.of(options, members.problem.observed.dtype)
-    return _fit_program(members, thresholds, free, options.program_key())
+    return _fit_program(members, thresholds, free, _program_key(options, members.problem.observed.dtype))
 
 
 def fit_one(member: EngineInput, free: FreeParameters, options: FitOptions) -> EngineOutput:
     """`fit_program` of a batch of one from the member itself (no leading axis): the host stacks nothing,
     the program returns the `EngineOutput` with a batch axis of 1."""
     thresholds = Thresholds.of(options, member.problem.observed.dtype)
-    return _fit_program_of_one(member, thresholds, free, options.program_key())
+    return _fit_program_of_one(member, thresholds, free, _program_key(options, member.problem.observed.dtype))
+
+
+def _program_key(options: FitOptions, dtype) -> FitOptions:
+    """``options.program_key()``, without ``record_history`` when the solver keeps its history anyway
+    (`records_history`): a fit with convergence plots and one without run the same program."""
+    key = options.program_key()
+    return dataclasses.replace(key, record_history=False) if records_history(options, dtype) else key
 
 
 @jit(static_argnames=("free", "options"))
@@ -755,7 +782,7 @@ def fit_on_devices(members: EngineInput, free: FreeParameters, options: FitOptio
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
         thresholds = Thresholds.of(options, dtype)
         return _sharded_fit_program(jax.device_put(members, sharding), thresholds, free,
-                                    options.program_key(), mesh)
+                                    _program_key(options, dtype), mesh)
     size = jax.tree_util.tree_leaves(members)[0].shape[0] // len(devices)
     outs = [fit_program(jax.device_put(jax.tree_util.tree_map(lambda x, k=k: x[k * size:(k + 1) * size],
                                                               members), device), free, options)

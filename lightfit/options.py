@@ -85,7 +85,9 @@ class FitOptions:
             (removes the bias of weights taken from noisy observations).
         pixel_fraction: use a random fraction of the usable pixels.
         seed: for candidates and pixel subsampling.
-        record_history: also record the cost after each step of the final solve (for convergence plots).
+        record_history: also return the cost after each step of the final solve (for convergence plots).
+            The default solver keeps that history anyway, so with it this changes no compiled program;
+            optimistix's solvers step the final solve again to record it.
         shadows: force cast shadows on (``True``) or off (``False``); ``None`` (default) traces them for a
             non-convex mesh or several objects (`lightfit.shadows.needs_shadows`).
         shadow_rounds: with shadows, at most this many solves, each with the visibility held fixed at the
@@ -162,16 +164,18 @@ class FitOptions:
         atol = self.atol if self.atol is not None else (1e-6 if double else 1e-3)
         return rtol, atol
 
-    def make_solver(self, dtype, linearize=None):
+    def make_solver(self, dtype, linearize=None, history_length: int = 0):
         """The optimistix solver. ``lm`` with ``structured`` is `lightfit.solver.NormalLevenbergMarquardt`
         (``linearize(theta, args) -> (r, J)``: the structured Jacobian; ``None`` differentiates the
-        residual function); the others are optimistix's own with lineax linear solvers."""
+        residual function; ``history_length``: the per-step costs it keeps); the others are optimistix's
+        own with lineax linear solvers."""
         rtol, atol = self.tolerances(dtype)
         norm = optx.rms_norm
         if self.solver == "bfgs":
             return optx.BFGS(rtol=rtol, atol=atol, norm=norm)
         if self.linear_solver == "structured":
-            return NormalLevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linearize=linearize)
+            return NormalLevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linearize=linearize,
+                                            history_length=history_length)
         linear = LINEAR_SOLVERS[self.linear_solver]()
         if self.solver == "lm":
             return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=norm, linear_solver=linear)

@@ -47,7 +47,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 # Damping at the start, relative to the scaled Hessian's unit diagonal: Gauss–Newton-like first steps.
 INITIAL_DAMPING = 1e-4
@@ -77,6 +77,8 @@ class _State(eqx.Module):
     evaluated: Bool[Array, ""]  # whether the start has been evaluated (the first step does it)
     terminate: Bool[Array, ""]
     result: optx.RESULTS
+    costs: Float[Array, " H"]  # the cost after each step, the start's first (NaN past `recorded`)
+    recorded: Int[Array, ""]
 
 
 def _column_norms(gram: Float[Array, "p p"]) -> Float[Array, " p"]:
@@ -106,13 +108,16 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     ``y`` and the residuals must be flat arrays. Attributes: ``rtol``, ``atol`` (the step test, RMS norm of
     scaled parameters); ``linearize(y, args) -> (r (N,), J (N, p))``, or ``None`` for ``jax.jacfwd`` of the
-    residual function (then the residual function is evaluated once more per step).
+    residual function (then the residual function is evaluated once more per step); ``history_length``: the
+    costs kept in the state, ``0.5 |r|^2`` at the current point after each step (the first step's is the
+    start's), the first ``history_length`` of them (a convergence history at the price of a store per step).
     """
 
     rtol: float
     atol: float
     norm: Callable = optx.rms_norm
     linearize: Callable | None = None
+    history_length: int = 0
 
     def _evaluate(self, fn, y, args):
         if self.linearize is not None:
@@ -139,7 +144,8 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                       gradient=jnp.zeros(p, dtype), column_scale=jnp.ones(p, dtype),
                       damping=jnp.asarray(INITIAL_DAMPING, dtype), growth=jnp.asarray(2.0, dtype),
                       step=jnp.zeros(p, dtype), evaluated=jnp.asarray(False), terminate=jnp.asarray(False),
-                      result=optx.RESULTS.successful)
+                      result=optx.RESULTS.successful,
+                      costs=jnp.full(self.history_length, jnp.nan, f_struct.dtype), recorded=jnp.array(0))
 
     def step(self, fn, y, args, options: dict[str, Any], state: _State, tags):
         first = ~state.evaluated  # the evaluation of the start: its step is zero
@@ -174,10 +180,13 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         step = damped_step(hessian, gradient, damping)
         # A start whose residuals or Jacobian are not finite stops at once.
         failed = first & ~finite
+        costs = state.costs.at[state.recorded].set(0.5 * jnp.sum(residual ** 2), mode="drop") \
+            if self.history_length else state.costs
         state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,
                        damping=damping, growth=jnp.minimum(growth, 1e10), step=step,
                        evaluated=jnp.asarray(True), terminate=failed | self._small(step, y, scale),
-                       result=optx.RESULTS.where(failed, optx.RESULTS.nonfinite, state.result))
+                       result=optx.RESULTS.where(failed, optx.RESULTS.nonfinite, state.result),
+                       costs=costs, recorded=jnp.minimum(state.recorded + 1, self.history_length))
         return y, state, None
 
     def terminate(self, fn, y, args, options, state: _State, tags):

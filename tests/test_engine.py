@@ -148,9 +148,10 @@ def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
 def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
     """A second capture with another number of object pixels in the same pixel bucket (a slightly larger
     object, 40^2: 912 and 968 pixels, both in the 1024 bucket) reuses every compiled program of the whole
-    fit (rasterize, build, engine, result), and so does a repeated fit with the convergence history recorded.
-    (40^2, the size of this module's other fits and in the smallest bucket, so the engine programs are
-    shared with them and with other modules' fits.)"""
+    fit (rasterize, build, engine, result), and a fit with the convergence history recorded (for plots) runs
+    the same programs: the default solver keeps its history as it steps. (40^2, the size of this module's
+    other fits and in the smallest bucket, so the engine programs are shared with them and with other
+    modules' fits.)"""
     cam = camera()
     small = lf.Mesh.from_arrays(np.asarray(sphere.vertices), np.asarray(sphere.faces),
                                 vertex_normals=np.asarray(sphere.vertex_normals))
@@ -170,10 +171,12 @@ def test_new_pixel_count_in_the_same_bucket_compiles_nothing(sphere):
             fits.append((options.record_history, mesh is large, len(_COMPILES) - before, result))
     assert all(result.success for *_, result in fits)
     counts = [f[2] for f in fits]
-    # The default program may come compiled from this module's earlier 40^2 fits; the history program is
-    # new here (compiled at fits[3]: the counter counts), and neither compiles again for the other captures.
-    assert counts[3] > 0 and counts[1:3] == [0, 0] and counts[4:] == [0, 0], counts
-    assert fits[4][3].history is not None and len(fits[4][3].history) >= 2
+    # The program may come compiled from this module's earlier 40^2 fits (fits[0] may compile); nothing
+    # compiles again, for the other captures or with the history recorded.
+    assert counts[1:] == [0] * 5, counts
+    assert fits[0][3].history is None and all(f[3].history is None for f in fits[:3])
+    for _, _, _, result in fits[3:]:
+        assert len(result.history) >= 2 and result.history[-1] == pytest.approx(result.cost, rel=1e-3)
 
 
 def test_history_is_the_final_solve(sphere):

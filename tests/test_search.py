@@ -149,8 +149,8 @@ def test_the_engine_solves_the_exchange_after_the_search(dealt_wrong):
     member = engine_input(problem, free, initial_rig=wrong, noise=noise)
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], (wrong, material))
     loop = jit(solve_from_starts, static_argnames=("free", "options"))
-    _, param, theta, _, _, solved = loop(member, *one, jnp.zeros(1), free=free, options=options,
-                                         thresholds=Thresholds.of(options, problem.observed.dtype))
+    _, param, theta, _, _, solved, _ = loop(member, *one, jnp.zeros(1), free=free, options=options,
+                                            thresholds=Thresholds.of(options, problem.observed.dtype))
     rig, _ = param.unpack(theta)
     assert int(solved) >= 2
     for fitted, true in zip(rig.lights, truth.lights, strict=True):
@@ -159,9 +159,9 @@ def test_the_engine_solves_the_exchange_after_the_search(dealt_wrong):
 
     plain = jit(solve_one, static_argnames="options")
     anchored = Parameterization.anchored(wrong, material, free, problem.length_scale)
-    _, _, plain_cost, _, _, _ = plain(problem, anchored, options=options)
+    _, _, plain_cost, *_ = plain(problem, anchored, options=options)
     true_anchor = Parameterization.anchored(truth, material, free, problem.length_scale)
-    _, _, true_cost, _, _, _ = plain(problem, true_anchor, options=options)
+    _, _, true_cost, *_ = plain(problem, true_anchor, options=options)
     chi2_limit = float(chi2_quantile_999(free.size))
     assert 2 * (float(plain_cost) - float(true_cost)) > 10 * chi2_limit, (float(plain_cost), float(true_cost))
 
