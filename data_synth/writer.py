@@ -22,6 +22,7 @@ from data_synth.noise import apply_noise
 from data_synth.rigs import scale_rig
 from data_synth.scenes import SceneGeometry
 from lightfit.capture import LightSpec, Truth, load_mesh, write_capture
+from lightfit.compiler import jit
 from lightfit.effects import Effects
 from lightfit.raster import rasterize
 from lightfit.render import render_gbuffer
@@ -111,6 +112,10 @@ def _effects(scene: Scene, shading: str, specular_model: str, shadows: bool | No
     return Effects.of(scene, shading=shading, specular_model=specular_model, shadows=shadows)
 
 
+# One compiled program per G-buffer shape (called op by op, the shader compiled ~40 small XLA programs).
+_shade = jit(shade, static_argnames=("effects",))
+
+
 def _gbuffer(mesh: Mesh, camera: Camera, rig: LightRig, effects: Effects):
     """The camera's G-buffer, with the rig's visibility when the effects call for cast shadows."""
     gbuffer = rasterize(mesh, camera)
@@ -143,7 +148,7 @@ def normalize_brightness(mesh: Mesh, cameras: Sequence[Camera], rig: LightRig, m
                                 shadows=shadows)
     values = []
     for gbuffer in gbuffers:
-        radiance = np.asarray(shade(gbuffer, rig, material, effects), np.float64) * exposure
+        radiance = np.asarray(_shade(gbuffer, rig, material, effects), np.float64) * exposure
         values.append(radiance.max(axis=2)[np.asarray(gbuffer.mask)])
     values = np.concatenate(values)
     if values.size == 0 or values.max() <= 0:
