@@ -498,11 +498,13 @@ def test_json_lines(good, bad_captures, tmp_path, capsys):
 
 
 def test_per_image(good, tmp_path, capsys):
-    """--per-image: one independent fit per image, in OUT/<capture>/<image>/ (two identical views here)."""
+    """--per-image: one independent fit per image, in OUT/<capture>/<image>/ (two identical views here).
+    (``--starts 2``, as the module's other batches of two: one compiled batch program for the three.)"""
     capture = _copy(good, tmp_path, "pair")
     _two_identical_views(capture)
     out = tmp_path / "out"
-    assert cli.main(["fit", str(capture), "--out", str(out), "--per-image", "--no-plots", "--json"]) == 0
+    assert cli.main(["fit", str(capture), "--out", str(out), "--per-image", "--starts", "2", "--no-plots",
+                     "--json"]) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [line["capture"]["view"] for line in lines] == ["view_000", "view_001"]
     for view in ("view_000", "view_001"):
@@ -699,11 +701,13 @@ def test_command_persistent_cache_serves_a_fresh_process(readme_command, tmp_pat
 
 def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsys):
     """--batch: the good captures are solved as one vmapped group and agree with separate fits (to a tenth of
-    a standard error); a bad capture among them is still reported on its own line (exit 2)."""
+    a standard error); a bad capture among them is still reported on its own line (exit 2). (The batch with
+    ``--starts 2``: the program of the module's other batches of two; an easy capture solves one start.)"""
     first, second = _copy(good, tmp_path, "first"), _copy(good, tmp_path, "second")
     bad = bad_captures["missing mesh"]
     out = tmp_path / "out"
-    argv = ["fit", str(first), str(bad), str(second), "--batch", "--out", str(out), "--no-plots"]
+    argv = ["fit", str(first), str(bad), str(second), "--batch", "--starts", "2", "--out", str(out),
+            "--no-plots"]
     assert cli.main(argv) == 2
     assert len(_error_lines(capsys.readouterr().err)) == 1
     separate = tmp_path / "separate"
