@@ -10,7 +10,8 @@ a user cache folder:
 * ``lightfit ... --cache-dir DIR`` moves it and ``--no-cache`` turns it off for one command.
 
 Entries are keyed by JAX on the program, the JAX/XLA version and the device, so a stale entry is never used;
-deleting the folder is always safe.
+deleting the folder is always safe. Beside the executables, the folder's ``programs/`` keeps the traced
+programs themselves (`lightfit.program_store`), so that a fresh process skips tracing too.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import os
 from pathlib import Path
 
 CACHE_ENV = "LIGHTFIT_CACHE_DIR"
+PROGRAMS = "programs"  # the subfolder of traced programs
 _OFF = {"", "off", "none", "0", "false", "no"}
 # Every program is kept: a fit's many small ones (rasterizer, compaction, eager ops) add up to seconds.
 _MIN_COMPILE_SECONDS = 0.0
@@ -36,12 +38,15 @@ def default_cache_dir() -> Path | None:
 def enable_compilation_cache(path: str | os.PathLike | None) -> Path | None:
     """Use ``path`` as JAX's persistent compilation cache (created if missing); ``None`` leaves it off.
 
-    Call it before the first compilation of the process: JAX opens the cache once. Returns the folder used,
-    or ``None`` (off, or the folder cannot be created: then fits simply compile as usual).
+    Call it before the first compilation of the process: JAX opens the cache once. It also turns on
+    lightfit's store of traced programs in the folder's ``programs/`` (`lightfit.program_store`). Returns
+    the folder used, or ``None`` (off, or the folder cannot be created: then fits simply compile as usual).
     """
     if path is None:
         return None
     import jax
+
+    from lightfit import program_store
 
     folder = Path(path)
     try:
@@ -50,4 +55,5 @@ def enable_compilation_cache(path: str | os.PathLike | None) -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", _MIN_COMPILE_SECONDS)
+    program_store.use(folder / PROGRAMS)
     return folder

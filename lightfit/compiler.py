@@ -20,12 +20,15 @@ cache keys a program on its options too, so a cached program is never one compil
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
+
+from lightfit import program_store
 
 OPTIONS_ENV = "LIGHTFIT_XLA_OPTIONS"
 # The options lightfit's programs are compiled with (XLA DebugOptions fields, by name).
@@ -76,6 +79,12 @@ class _LazyJit:
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted = fun, kwargs, None
         self._plain = jax.jit(fun, **kwargs)
+        static = kwargs.get("static_argnames", ())
+        self._static = frozenset((static,) if isinstance(static, str) else static)
+        # Which calls `lightfit.program_store` may serve: keyword-addressable arguments, no other jit option.
+        self._signature = inspect.signature(fun)
+        self._storable = set(kwargs) <= {"static_argnames"} and all(
+            p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) for p in self._signature.parameters.values())
 
     def _compiled(self):
         if self._jitted is None:
@@ -87,6 +96,15 @@ class _LazyJit:
     def __call__(self, *args, **kwargs):
         if not _at_top_level(args, kwargs):
             return self._plain(*args, **kwargs)
+        if self._storable and program_store.folder() is not None:
+            # The program store's program of this call (traced once per key, ever), where it has one.
+            bound = self._signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            static = tuple((k, v) for k, v in bound.arguments.items() if k in self._static)
+            dynamic = {k: v for k, v in bound.arguments.items() if k not in self._static}
+            out = program_store.run(self._fun, static, dynamic, compiler_options())
+            if out is not program_store.NOT_STORED:
+                return out
         return self._compiled()(*args, **kwargs)
 
     def __getattr__(self, name: str):  # lower, trace, eval_shape, _cache_size, clear_cache, ...

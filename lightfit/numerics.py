@@ -197,8 +197,10 @@ def clipped_normal_mean_and_slope(mean: Float[ArrayLike, "..."], std: Float[Arra
 _Z_999 = 3.090232306167813
 
 
-def chi2_quantile_999(dof: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+def chi2_quantile_999(dof: Float[ArrayLike, "..."], xp=jnp) -> Float[Array, "..."]:
     """The 0.999 quantile of a chi-square with ``dof`` degrees of freedom, by the Wilson–Hilferty cube
-    approximation (relative error below 2% at ``dof >= 3``, below 0.1% at ``dof >= 100``; device code)."""
-    dof = jnp.maximum(jnp.asarray(dof, jnp.result_type(float)), 1.0)
-    return dof * (1.0 - 2.0 / (9.0 * dof) + _Z_999 * jnp.sqrt(2.0 / (9.0 * dof))) ** 3
+    approximation (relative error below 2% at ``dof >= 3``, below 0.1% at ``dof >= 100``). ``xp``:
+    ``jax.numpy`` (device code) or ``numpy`` (the host's words: no dispatch of device operations), in JAX's
+    default float type either way, so host and device agree."""
+    dof = xp.maximum(xp.asarray(dof, jnp.result_type(float)), 1.0)
+    return dof * (1.0 - 2.0 / (9.0 * dof) + _Z_999 * xp.sqrt(2.0 / (9.0 * dof))) ** 3

@@ -21,6 +21,7 @@ from typing import Callable, Literal
 import equinox as eqx
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
@@ -143,10 +144,14 @@ class FitOptions:
             raise InvalidSceneError("fit: shadow_rounds must be >= 1 and shadow_margin_deg >= 0, got "
                                     f"{self.shadow_rounds}, {self.shadow_margin_deg}")
 
-    def reduced_chi2_limit(self, nfree):
-        """The largest acceptable reduced chi-square for ``nfree`` degrees of freedom (see ``accept_chi2``);
-        jnp, so device code and host formatting share it."""
-        return Thresholds.of(self).reduced_chi2_limit(nfree)
+    def reduced_chi2_limit(self, nfree) -> float:
+        """The largest acceptable reduced chi-square for ``nfree`` degrees of freedom (see ``accept_chi2``),
+        on the host (NumPy, in JAX's default float type: the value `Thresholds.reduced_chi2_limit` gives
+        the device code)."""
+        if self.accept_chi2 is not None:
+            return float(np.asarray(self.accept_chi2, jnp.result_type(float)))
+        nfree = np.maximum(np.asarray(nfree, jnp.result_type(float)), 1.0)
+        return float(chi2_quantile_999(nfree, xp=np) / nfree)
 
     def program_key(self) -> FitOptions:
         """These options without the values `Thresholds` carries as arrays (``search_misfit``,

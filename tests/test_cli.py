@@ -664,13 +664,16 @@ def test_readme_first_command_recovers_the_truth(readme_command):
 CACHE_SCRIPT = """
 import json, sys
 import jax
-events = {"hits": 0, "compiled": []}
+events = {"hits": 0, "compiled": [], "traced": []}
 jax.monitoring.register_event_listener(
     lambda event, **kw: events.__setitem__("hits",
                                            events["hits"] + (event == "/jax/compilation_cache/cache_hits")))
-jax.monitoring.register_event_duration_secs_listener(
-    lambda event, duration, **kw: events["compiled"].append(kw.get("fun_name", "?"))
-    if event == "/jax/core/compile/backend_compile_duration" else None)
+def on_duration(event, duration, **kw):
+    if event == "/jax/core/compile/backend_compile_duration":
+        events["compiled"].append(kw.get("fun_name", "?"))
+    elif event == "/jax/core/compile/jaxpr_trace_duration":
+        events["traced"].append(kw.get("fun_name", "?"))
+jax.monitoring.register_event_duration_secs_listener(on_duration)
 from lightfit.cli import main
 status = main(["fit", sys.argv[1], "--out", sys.argv[2], "--cache-dir", sys.argv[3]])
 with open(sys.argv[4], "w") as events_file:
@@ -682,7 +685,8 @@ def test_command_persistent_cache_serves_a_fresh_process(readme_command, tmp_pat
     """``lightfit fit`` keeps compiled programs in its cache folder: after the README's command filled a fresh
     one (named by ``$LIGHTFIT_CACHE_DIR``), a second, fresh process running the same fit with the same
     folder (``--cache-dir``) loads every program it needs, the fit program included, from it instead of
-    compiling."""
+    compiling, and the traced fit program too (`lightfit.program_store`) instead of tracing it; its numbers
+    are those of the first process, to the last bit."""
     assert readme_command.finished().returncode == 0, readme_command.finished().stderr[-3000:]
     assert any(readme_command.cache.iterdir())
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
@@ -697,6 +701,13 @@ def test_command_persistent_cache_serves_a_fresh_process(readme_command, tmp_pat
     # XLA's compile event fires for every program a process needs, cache hit or not.
     assert any("fit_program" in name for name in run["compiled"]), run
     assert run["hits"] >= len(run["compiled"]), run  # all from disk
+    assert any(name.startswith("_fit_program") for name in
+               (path.name for path in (readme_command.cache / "programs").iterdir()))
+    assert "stored__fit_program_of_one" in run["traced"], run["traced"]
+    assert not any(name.startswith("_fit_program") for name in run["traced"]), run["traced"]
+    first = json.loads((readme_command.out / "sphere_1light" / "result.json").read_text())
+    second = json.loads((tmp_path / "out" / "sphere_1light" / "result.json").read_text())
+    assert second["parameters"] == first["parameters"]
 
 
 def test_batch_flag_solves_captures_together(good, bad_captures, tmp_path, capsys):
