@@ -15,8 +15,8 @@ exported (a host callback, an effect) is simply traced as usual; a stored file t
 replaced. Deleting the folder is always safe.
 
 The store is on only where it was turned on (`use`; `lightfit.cache.enable_compilation_cache` does it,
-beside JAX's cache): a library user or a test that patches lightfit's functions in its process never gets a
-program traced from other code.
+beside JAX's cache, unless ``$LIGHTFIT_PROGRAM_STORE`` is ``off``): a library user or a test that patches
+lightfit's functions in its process never gets a program traced from other code.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from typing import Any, Callable
 import jax
 
 _log = logging.getLogger(__name__)
+STORE_ENV = "LIGHTFIT_PROGRAM_STORE"  # "off" keeps the store off (the compilation cache stays on)
 _FORMAT = 1  # of a stored file; part of the key
 _SUFFIX = ".program"
 _folder: Path | None = None
@@ -50,7 +51,8 @@ def use(folder: str | os.PathLike | None) -> Path | None:
     ``jax.export`` serializes with: then every program is traced as usual)."""
     global _folder
     _memo.clear()
-    if folder is None or importlib.util.find_spec("flatbuffers") is None:
+    if folder is None or importlib.util.find_spec("flatbuffers") is None \
+            or os.environ.get(STORE_ENV, "on").strip().lower() in {"off", "0", "no", "false", "none"}:
         _folder = None
         return None
     path = Path(folder)

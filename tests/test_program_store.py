@@ -112,3 +112,10 @@ def test_the_store_is_off_unless_turned_on(tmp_path):
     assert program_store.folder() is None
     powered(Scaled(jnp.ones(2, jnp.float32), "x"), 1.0, power=2)
     assert program_store.run(powered.__wrapped__, (("power", 2),), {}, {}) is program_store.NOT_STORED
+
+
+def test_the_environment_variable_keeps_it_off(tmp_path, monkeypatch):
+    monkeypatch.setenv(program_store.STORE_ENV, "off")
+    assert program_store.use(tmp_path) is None and program_store.folder() is None
+    powered(Scaled(jnp.ones(2, jnp.float32), "x"), 1.0, power=2)
+    assert list(tmp_path.iterdir()) == []
