@@ -27,9 +27,9 @@ is given the material with n = 10 (shininess free, its closed-form ladder starts
 * ``fresh``: a fresh process's first fit (``python -c "import lightfit ...; fit_observations(...)"``, 64²
   by default), wall time of the subprocess (interpreter start and import included), with
   ``LIGHTFIT_CACHE_DIR`` set to an empty temporary folder and `lightfit.cache.enable_compilation_cache`
-  called first (cold), then again with the same folder: first with ``LIGHTFIT_PROGRAM_STORE=off`` (the
-  compiled executables from the cache, every program traced: the warm process before
-  `lightfit.program_store`), then with the store (warm: the traced programs from it too).
+  called first (cold), then again with the same folder (warm); first with ``LIGHTFIT_PROGRAM_STORE=off``
+  (warm: the compiled executables from the cache, every program traced, as before
+  `lightfit.program_store`), then with the store in a folder of its own (warm: the traced programs too).
 * ``batch``: B captures of 64² (same mesh, camera and material; per member a random light direction within
   40 deg of the camera and its own noise), ``lightfit.fit_batch`` in steady state (median of repeats, the
   first call apart): fits/s = B / wall time, with the engine and host parts.
@@ -327,48 +327,56 @@ def _child_env(**extra) -> dict:
 
 def part_fresh(args, rows: list, log) -> None:
     code = FRESH_CHILD.format(root=str(ROOT), size=args.fresh_size)
-    with tempfile.TemporaryDirectory(prefix="lightfit-cache-") as cache:
-        # warm, no program store: the executables from the cache, the programs traced as before the store
-        # (the baseline of the same run); then warm with both.
-        for phase, store in (("cold", "on"), ("warm, no program store", "off"), ("warm", "on")):
-            started = time.perf_counter()
-            done = subprocess.run(
-                [sys.executable, "-c", code],
-                env=_child_env(LIGHTFIT_CACHE_DIR=cache, LIGHTFIT_PROGRAM_STORE=store),
-                capture_output=True,
-                text=True,
-                timeout=args.child_timeout,
-            )
-            wall = time.perf_counter() - started
-            inner = {}
-            for line in done.stdout.splitlines():
-                if line.startswith("RESULT "):
-                    inner = json.loads(line[7:])
-            if done.returncode != 0:
-                log(f"[fresh {phase}] failed ({done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
-            entries = sum(1 for _ in Path(cache).rglob("*") if _.is_file() and _.parent.name != "programs")
-            programs = sum(1 for _ in Path(cache, "programs").glob("*.program"))
-            rows.append(
-                {
-                    "part": "fresh",
-                    "phase": phase,
-                    "size": args.fresh_size,
-                    "wall_s": wall,
-                    "import_s": inner.get("import_s"),
-                    "scene_s": inner.get("scene_s"),
-                    "fit_s": inner.get("fit_s"),
-                    "status": inner.get("status"),
-                    "cache_files": entries,
-                    "stored_programs": programs,
-                    "rc": done.returncode,
-                }
-            )
-            log(
-                f"[fresh {phase}] process wall {wall:.2f} s "
-                f"(import {inner.get('import_s', float('nan')):.2f} s, "
-                f"first fit {inner.get('fit_s', float('nan')):.2f} s), cache files {entries}, stored "
-                f"programs {programs}"
-            )
+    # Without the program store first, in a cache folder of its own (the warm process before
+    # `lightfit.program_store`: compiled executables from the cache, every program traced), the baseline of
+    # the same run; then with it in another folder (warm: the traced programs from it too). A cache filled
+    # with the store holds the executables of the stored programs' calls, not those of the traced ones.
+    for store in ("off", "on"):
+        with tempfile.TemporaryDirectory(prefix="lightfit-cache-") as cache:
+            for phase in ("cold", "warm"):
+                _fresh_child(args, rows, log, code, cache, store, phase)
+
+
+def _fresh_child(args, rows: list, log, code: str, cache: str, store: str, phase: str) -> None:
+    started = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        env=_child_env(LIGHTFIT_CACHE_DIR=cache, LIGHTFIT_PROGRAM_STORE=store),
+        capture_output=True,
+        text=True,
+        timeout=args.child_timeout,
+    )
+    wall = time.perf_counter() - started
+    inner = {}
+    for line in done.stdout.splitlines():
+        if line.startswith("RESULT "):
+            inner = json.loads(line[7:])
+    if done.returncode != 0:
+        log(f"[fresh {phase}] failed ({done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
+    entries = sum(1 for _ in Path(cache).rglob("*") if _.is_file() and _.parent.name != "programs")
+    programs = sum(1 for _ in Path(cache, "programs").glob("*.program"))
+    rows.append(
+        {
+            "part": "fresh",
+            "phase": phase,
+            "program_store": store,
+            "size": args.fresh_size,
+            "wall_s": wall,
+            "import_s": inner.get("import_s"),
+            "scene_s": inner.get("scene_s"),
+            "fit_s": inner.get("fit_s"),
+            "status": inner.get("status"),
+            "cache_files": entries,
+            "stored_programs": programs,
+            "rc": done.returncode,
+        }
+    )
+    log(
+        f"[fresh {phase}, program store {store}] process wall {wall:.2f} s "
+        f"(import {inner.get('import_s', float('nan')):.2f} s, "
+        f"first fit {inner.get('fit_s', float('nan')):.2f} s), cache files {entries}, stored "
+        f"programs {programs}"
+    )
 
 
 def part_batch(args, rows: list, log) -> None:
@@ -529,6 +537,7 @@ WHOLE_COLUMNS = [
 ]
 FRESH_COLUMNS = [
     ("phase", "cache"),
+    ("program_store", "program store"),
     ("size", "size"),
     ("wall_s", "process wall s"),
     ("import_s", "import s"),
