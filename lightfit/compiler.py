@@ -68,8 +68,29 @@ def _at_top_level(args, kwargs) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
 
 
+# A program with an array argument of at least this many elements is compiled with XLA's defaults instead of
+# `DEFAULT_OPTIONS`: the fusion emitters' kernels run faster on large arrays, and there the run, not the
+# compile, is what a user waits for. The engine program of a one-light fit, 2-core CPU, same process:
+# 64² (5k residuals) 22 vs 24 ms per fit (XLA's defaults vs classic emitters), 128² 45 vs 50 ms, 256² (86k
+# residuals) 94 vs 124 ms, 512² 224 vs 276 ms; compiling it takes ~1.6x the CPU time with the defaults
+# (15.5-18.1 vs 8.8-10.4 CPU s at 64²). 2^16 elements: between 128² and 256² of pixels x channels.
+LARGE_ARRAY = 1 << 16
+
+
+def options_for(args, kwargs) -> dict[str, Any]:
+    """The compiler options of a call with these arguments: `compiler_options`, or none (XLA's defaults)
+    when one of its arrays has `LARGE_ARRAY` elements or more."""
+    options = compiler_options()
+    if options and any(getattr(leaf, "size", 0) >= LARGE_ARRAY for leaf in jax.tree_util.tree_leaves(
+            (args, kwargs)) if hasattr(leaf, "shape")):
+        return {}
+    return options
+
+
 class _LazyJit:
-    """``jax.jit(fun, **kwargs)`` with `compiler_options`, made at the first use (call, ``lower``, ...).
+    """``jax.jit(fun, **kwargs)`` with the compiler options of each call (`options_for`), each variant made at
+    its first use (call, ``lower``, ...; attributes such as ``lower`` are those of the `compiler_options`
+    variant).
 
     Called under another transformation (inside a user's ``jax.jit``, ``grad`` or ``vmap``) it is the plain
     ``jax.jit(fun, **kwargs)``: JAX takes compiler options only on the outermost jit, and the outer program's
@@ -77,8 +98,9 @@ class _LazyJit:
 
     def __init__(self, fun: Callable, kwargs: dict[str, Any]):
         functools.update_wrapper(self, fun)
-        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self._fun, self._kwargs = fun, kwargs
         self._plain = jax.jit(fun, **kwargs)
+        self._variants: dict[tuple, Any] = {(): self._plain}  # sorted option items -> jax.jit
         static = kwargs.get("static_argnames", ())
         self._static = frozenset((static,) if isinstance(static, str) else static)
         # Which calls `lightfit.program_store` may serve: keyword-addressable arguments, no other jit option.
@@ -86,29 +108,42 @@ class _LazyJit:
         self._storable = set(kwargs) <= {"static_argnames"} and all(
             p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) for p in self._signature.parameters.values())
 
+    def _with(self, options: dict[str, Any]):
+        key = tuple(sorted(options.items()))
+        jitted = self._variants.get(key)
+        if jitted is None:
+            jitted = self._variants[key] = jax.jit(self._fun, **self._kwargs, compiler_options=options)
+        return jitted
+
     def _compiled(self):
-        if self._jitted is None:
-            options = compiler_options()
-            self._jitted = jax.jit(self._fun, **self._kwargs, compiler_options=options) if options \
-                else self._plain
-        return self._jitted
+        return self._with(compiler_options())
 
     def __call__(self, *args, **kwargs):
         if not _at_top_level(args, kwargs):
             return self._plain(*args, **kwargs)
+        options = options_for(args, kwargs)
         if self._storable and program_store.folder() is not None:
             # The program store's program of this call (traced once per key, ever), where it has one.
             bound = self._signature.bind(*args, **kwargs)
             bound.apply_defaults()
             static = tuple((k, v) for k, v in bound.arguments.items() if k in self._static)
             dynamic = {k: v for k, v in bound.arguments.items() if k not in self._static}
-            out = program_store.run(self._fun, static, dynamic, compiler_options())
+            out = program_store.run(self._fun, static, dynamic, options)
             if out is not program_store.NOT_STORED:
                 return out
-        return self._compiled()(*args, **kwargs)
+        return self._with(options)(*args, **kwargs)
 
-    def __getattr__(self, name: str):  # lower, trace, eval_shape, _cache_size, clear_cache, ...
-        if name.startswith("__") or name in {"_fun", "_kwargs", "_jitted", "_plain"}:
+    def _cache_size(self) -> int:
+        """Programs compiled so far, over every variant."""
+        return sum(jitted._cache_size() for jitted in self._variants.values())
+
+    def clear_cache(self) -> None:
+        for jitted in self._variants.values():
+            jitted.clear_cache()
+
+    def __getattr__(self, name: str):  # lower, trace, eval_shape, ...
+        if name.startswith("__") or name in {"_fun", "_kwargs", "_variants", "_plain", "_static",
+                                             "_signature", "_storable"}:
             raise AttributeError(name)
         return getattr(self._compiled(), name)
 

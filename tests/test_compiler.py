@@ -91,3 +91,21 @@ def test_a_lightfit_program_inside_a_user_transformation(sphere_scene):
                                                                        rig.ambient.intensity * s),
                                                   material, sensor, effects))(scales)
     np.testing.assert_allclose(np.asarray(batch[1]), direct, rtol=1e-5, atol=1e-6)
+
+
+def test_a_call_with_a_large_array_gets_xla_defaults():
+    """Arrays of `LARGE_ARRAY` elements or more: XLA's default options (faster kernels, where the run
+    dominates); smaller calls: lightfit's (faster compilation). Same values either way."""
+
+    @compiler.jit
+    def squared_sum(x):
+        return jnp.sum(x * x)
+
+    small = jnp.ones(compiler.LARGE_ARRAY - 1, jnp.float32)
+    large = jnp.ones(compiler.LARGE_ARRAY, jnp.float32)
+    assert compiler.options_for((small,), {}) == compiler.compiler_options()
+    assert compiler.options_for((large,), {}) == {}
+    assert float(squared_sum(small)) == compiler.LARGE_ARRAY - 1
+    assert float(squared_sum(large)) == compiler.LARGE_ARRAY
+    assert squared_sum._cache_size() == 2  # one program per variant
+    assert squared_sum._variants[()]._cache_size() == 1  # the large call's: no options
