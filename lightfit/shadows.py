@@ -41,6 +41,9 @@ trusted.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
+
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -59,18 +62,45 @@ PAIR_CHUNK = 1 << 18
 # ------------------------------------------------------------------------------------------- when
 
 
+# The answers of `needs_shadows` for the meshes seen last (a digest of their vertices and faces -> the
+# answer): a batch or a series of fits of one object tests it once (the test is ~60 ms on a 5k-face sphere,
+# seconds on a million faces; the digest ~1% of that).
+_VERDICTS: OrderedDict[bytes, tuple[bool, str]] = OrderedDict()
+_VERDICTS_KEPT = 32
+
+
 def needs_shadows(mesh: Mesh) -> tuple[bool, str]:
     """Whether ``mesh`` can shadow itself, and why (plain words). Host NumPy: call it outside ``jit``.
 
     Zero-area faces are ignored and windings do not matter (so degenerate or flipped faces of a sphere do not
-    turn shadows on); see the module docstring for the test.
+    turn shadows on); see the module docstring for the test. The answer for a mesh of the same vertices and
+    faces as one of the last few is remembered, not computed again.
     """
+    vertices = np.ascontiguousarray(mesh.vertices)
+    faces = np.ascontiguousarray(mesh.faces)
+    digest = hashlib.blake2b(digest_size=20)
+    for array in (vertices, faces):
+        digest.update(f"{array.dtype.str}{array.shape}".encode())
+        digest.update(array.tobytes())
+    key = digest.digest()
+    if key in _VERDICTS:
+        _VERDICTS.move_to_end(key)
+        return _VERDICTS[key]
+    answer = _self_shadowing(vertices, faces)
+    _VERDICTS[key] = answer
+    if len(_VERDICTS) > _VERDICTS_KEPT:
+        _VERDICTS.popitem(last=False)
+    return answer
+
+
+def _self_shadowing(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, str]:
+    """`needs_shadows` of a mesh's host vertices ``(V, 3)`` and faces ``(F, 3)``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import ConvexHull, QhullError
 
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
     scale = max(float(np.ptp(vertices, axis=0).max()), 1e-30)
     _, inverse = np.unique(np.round(vertices / (1e-7 * scale)).astype(np.int64), axis=0, return_inverse=True)
     merged = inverse.reshape(-1)[faces]  # (F, 3) merged vertex ids

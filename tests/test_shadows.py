@@ -40,6 +40,24 @@ def test_needs_shadows(name, expected):
     assert lf.Effects.of(lf.Scene(_mesh(name), lf.Material()), shadows=not expected).shadows is not expected
 
 
+def test_needs_shadows_remembers_a_mesh_it_has_seen(monkeypatch):
+    """An equal mesh (another object, the same vertices and faces) is not tested again; a changed one is."""
+    from lightfit import shadows
+
+    tested = []
+    monkeypatch.setattr(shadows, "_VERDICTS", type(shadows._VERDICTS)())
+    real = shadows._self_shadowing
+    monkeypatch.setattr(shadows, "_self_shadowing", lambda v, f: tested.append(1) or real(v, f))
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    assert needs_shadows(lf.Mesh.from_trimesh(sphere))[0] is False
+    assert needs_shadows(lf.Mesh.from_trimesh(sphere.copy()))[0] is False
+    assert len(tested) == 1
+    dented = sphere.copy()
+    dented.vertices[0] *= 0.5  # a vertex pushed inside: no longer convex
+    assert needs_shadows(lf.Mesh.from_trimesh(dented))[0] is True
+    assert len(tested) == 2
+
+
 def test_shadow_scope_only_when_called_for(look_at):
     rig = lf.LightRig([lf.DirectionalLight((0.3, 0.5, 1.0))], lf.AmbientLight(0.1))
     camera = look_at((0.0, 0.0, 4.0), width=24, height=24)
