@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lightfit.compiler import jit
 from lightfit.effects import Effects, shadows_for
 from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices, fit_one
 from lightfit.numerics import chi2_quantile_999
@@ -440,19 +441,26 @@ def disputed_pixels(problem: Problem, rig: LightRig, material: Material) -> np.n
     """``(P,)`` bool: pixels the photo says are misclassified: their chi-square at ``rig`` exceeds
     `DISPUTE_CHI2` and is lower with one (directional or point) light's visibility flipped. Such pixels sit
     in the band between the true and the current shadow edge, where a solve holding visibility fixed has no
-    gradient to move the edge; left in, they pull the light toward a wrong, self-consistent lit set."""
+    gradient to move the edge; left in, they pull the light toward a wrong, self-consistent lit set.
+    (One compiled program per structure, `_disputed`: op by op, its ~100 small operations were each
+    dispatched, and in a fresh process each looked up in the compilation cache, ~0.5 s a call.)"""
+    return np.asarray(_disputed(problem, rig, material))
+
+
+@jit
+def _disputed(problem: Problem, rig: LightRig, material: Material) -> jax.Array:
     model = model_values(problem, rig, material)
-    chi2 = np.sum(np.asarray(whiten(problem, model, None, 0.0)) ** 2, axis=1)
+    chi2 = jnp.sum(whiten(problem, model, None, 0.0) ** 2, axis=1)
     plain = dataclasses.replace(problem.effects, shadows=False)
-    better = np.zeros(chi2.shape, bool)
+    better = jnp.zeros(chi2.shape, bool)
     for index, light in enumerate(rig.lights):
         if light.kind == "area":
             continue  # soft shadows: no single flip to test
         unshadowed = problem.exposure * shade_light(problem.gbuffer, light, material, plain)
         seen = problem.gbuffer.surface.visibility[index]  # (P, 1)
         flipped = model + (1.0 - 2.0 * seen) * unshadowed
-        better |= np.sum(np.asarray(whiten(problem, flipped, None, 0.0)) ** 2, axis=1) < chi2
-    return (chi2 > DISPUTE_CHI2) & better & np.asarray(problem.valid)
+        better |= jnp.sum(whiten(problem, flipped, None, 0.0) ** 2, axis=1) < chi2
+    return (chi2 > DISPUTE_CHI2) & better & problem.valid
 
 
 def _pixel_part(visibility: tuple) -> tuple:
