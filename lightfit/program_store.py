@@ -30,7 +30,6 @@ import os
 import pickle
 import platform
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
@@ -210,7 +209,7 @@ def _program(fun: Callable, static: tuple, in_tree, specs: tuple, store: Path,
         stored = _export(fun, static, in_tree, specs)
         if stored is None:
             return None
-        _write(path, *stored)
+        _write(path, *stored[1:])
     exported, out_tree = stored[:2]
     return StoredProgram(exported, out_tree, fun.__name__, compiler_options)
 
@@ -255,11 +254,10 @@ def _export(fun: Callable, static: tuple, in_tree, specs: tuple):
     return exported, out_tree[0], serialized
 
 
-def _write(path: Path, exported, out_tree, serialized: bytes) -> None:
+def _write(path: Path, out_tree, serialized: bytes) -> None:
+    from lightfit.capture.atomic import write_bytes  # here: lightfit.capture imports the package itself
+
     try:
-        data = _dumps({"exported": serialized, "out_tree": out_tree})
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name, suffix=".tmp", delete=False) as f:
-            f.write(data)
-        os.replace(f.name, path)  # atomic: a concurrent reader sees the whole file or none
+        write_bytes(path, _dumps({"exported": serialized, "out_tree": out_tree}))  # the umask's mode
     except (OSError, pickle.PicklingError, TypeError, AttributeError) as error:  # or no pickle
         _log.debug("program store: not written %s: %s", path, error)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from lightfit import compiler, program_store
+from lightfit.capture.atomic import file_mode
 
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 traced_bodies = {"count": 0}
@@ -57,7 +58,8 @@ jax.monitoring.register_event_duration_secs_listener(
 def test_a_stored_program_serves_a_later_call_without_tracing(store):
     scaled = Scaled(jnp.linspace(0.5, 2.0, 5, dtype=jnp.float32), "x")
     first = powered(scaled, 1.0, power=3)
-    assert len(list(store.iterdir())) == 1
+    (path,) = store.iterdir()
+    assert path.stat().st_mode & 0o777 == file_mode()  # the umask's, as any file the command writes
     _later_process(store)
     before, traced_names[:] = traced_bodies["count"], []
     again = powered(scaled, 1.0, power=3)
