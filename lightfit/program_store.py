@@ -190,7 +190,14 @@ def run(fun: Callable, static: tuple, dynamic: dict, compiler_options: dict):
     except Exception as error:  # noqa: BLE001 - a leaf that is no array, an unhashable static argument
         _log.debug("program store: not stored %s: %s", fun.__qualname__, error)
         return NOT_STORED
-    return NOT_STORED if program is None else program(leaves)
+    if program is None:
+        return NOT_STORED
+    try:
+        return program(leaves)
+    except Exception as error:  # noqa: BLE001 - e.g. arrays on a device it was not exported for: trace as usual
+        _log.debug("program store: %s failed, traced instead: %s", fun.__qualname__, error)
+        _memo[memo_key] = None
+        return NOT_STORED
 
 
 def _program(fun: Callable, static: tuple, in_tree, specs: tuple, store: Path,

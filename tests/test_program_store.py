@@ -121,3 +121,14 @@ def test_the_environment_variable_keeps_it_off(tmp_path, monkeypatch):
     assert program_store.use(tmp_path) is None and program_store.folder() is None
     powered(Scaled(jnp.ones(2, jnp.float32), "x"), 1.0, power=2)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_stored_program_that_fails_to_run_falls_back_to_tracing(store, monkeypatch):
+    def broken(self, leaves):
+        raise RuntimeError("no such device")
+
+    monkeypatch.setattr(program_store.StoredProgram, "__call__", broken)
+    scaled = Scaled(jnp.arange(3.0, dtype=jnp.float32), "x")
+    again = powered(scaled, 1.0, power=2)
+    np.testing.assert_allclose(np.asarray(again.values), [1.0, 2.0, 5.0])
+    assert None in program_store._memo.values()  # not tried again in this process
