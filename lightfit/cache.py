@@ -21,7 +21,10 @@ from pathlib import Path
 
 CACHE_ENV = "LIGHTFIT_CACHE_DIR"
 PROGRAMS = "programs"  # the subfolder of traced programs
-_OFF = {"", "off", "none", "0", "false", "no"}
+# The words that turn a lightfit environment switch off (this module's, `lightfit.compiler`'s and
+# `lightfit.program_store`'s); for ``$LIGHTFIT_CACHE_DIR`` an empty value too.
+OFF_WORDS = frozenset({"off", "none", "0", "false", "no"})
+_OFF = OFF_WORDS | {""}
 # Every program is kept: a fit's many small ones (rasterizer, compaction, eager ops) add up to seconds.
 _MIN_COMPILE_SECONDS = 0.0
 

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from lightfit import program_store
+from lightfit.cache import OFF_WORDS
 
 OPTIONS_ENV = "LIGHTFIT_XLA_OPTIONS"
 # The options lightfit's programs are compiled with (XLA DebugOptions fields, by name).
@@ -49,7 +50,7 @@ def compiler_options() -> dict[str, Any]:
     """The options every lightfit program is compiled with: `DEFAULT_OPTIONS` where this jaxlib supports
     them and ``$LIGHTFIT_XLA_OPTIONS`` is not ``off``, else none (``{}``). Settled once per process."""
     choice = os.environ.get(OPTIONS_ENV, "default").strip().lower()
-    if choice in {"off", "none", "0", "false", "no"}:
+    if choice in OFF_WORDS:
         return {}
     if choice not in {"", "default", "on", "1", "true", "yes"}:
         raise ValueError(f"${OPTIONS_ENV}: expected 'default' or 'off', got {choice!r}")

@@ -36,6 +36,8 @@ from typing import Any, Callable
 
 import jax
 
+from lightfit.cache import OFF_WORDS
+
 _log = logging.getLogger(__name__)
 STORE_ENV = "LIGHTFIT_PROGRAM_STORE"  # "off" keeps the store off (the compilation cache stays on)
 _FORMAT = 1  # of a stored file; part of the key
@@ -51,7 +53,7 @@ def use(folder: str | os.PathLike | None) -> Path | None:
     global _folder
     _memo.clear()
     if folder is None or importlib.util.find_spec("flatbuffers") is None \
-            or os.environ.get(STORE_ENV, "on").strip().lower() in {"off", "0", "no", "false", "none"}:
+            or os.environ.get(STORE_ENV, "on").strip().lower() in OFF_WORDS:
         _folder = None
         return None
     path = Path(folder)
