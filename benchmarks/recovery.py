@@ -220,9 +220,9 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     truth_problem = _with_shadows(problem, synth.mesh, truth_rig)
     weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(truth_problem, truth_rig,
                                                                                   truth_material)
-    chi2_true = float(_chi2_at(truth_problem.with_weights(weights), free, truth_rig, truth_material))
-    chi2_fit = float(_chi2_at(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free,
-                              result.rig, result.material))
+    chi2_true = _chi2_at(truth_problem.with_weights(weights), free, truth_rig, truth_material)
+    chi2_fit = _chi2_at(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free,
+                        result.rig, result.material)
     p = len(result.names)
     threshold = float(chi2_quantile_999(p))
     global_basin = bool(chi2_fit - chi2_true <= threshold)
