@@ -13,8 +13,12 @@ ignore it.
 The options are settled once, at the first call of a lightfit program (importing lightfit neither starts a
 backend nor fixes anything before the user has configured JAX): a trivial program is compiled with them on the
 default backend, and a jaxlib that does not know one of them gets none, i.e. plain ``jax.jit`` behaviour,
-never an error. ``LIGHTFIT_XLA_OPTIONS=default`` (the default) or ``off`` chooses. The persistent compilation
-cache keys a program on its options too, so a cached program is never one compiled with other options.
+never an error. ``LIGHTFIT_XLA_OPTIONS`` chooses: ``default`` (the default), ``off`` (XLA's defaults), or
+``fast-compile`` (`FAST_COMPILE_OPTIONS`, for every call whatever its size: LLVM's lowest optimization level
+too, which cuts the CPU time of compiling the 64² engine program from ~9 to ~5.5 s and makes its runs 3-4x
+slower, 18-21 -> 58-90 ms on a 2-core CPU; for work that compiles more than it runs, such as the test suite).
+The persistent compilation cache and `lightfit.program_store` key a program on its options too, so a cached
+program is never one compiled with other options.
 """
 
 from __future__ import annotations
@@ -34,6 +38,9 @@ from lightfit.cache import OFF_WORDS
 OPTIONS_ENV = "LIGHTFIT_XLA_OPTIONS"
 # The options lightfit's programs are compiled with (XLA DebugOptions fields, by name).
 DEFAULT_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+# ``LIGHTFIT_XLA_OPTIONS=fast-compile``: the same, and no LLVM optimization of the generated kernels.
+FAST_COMPILE_OPTIONS: dict[str, Any] = {**DEFAULT_OPTIONS, "xla_backend_optimization_level": 0}
+_DEFAULT_WORDS = {"", "default", "on", "1", "true", "yes"}
 
 
 def supported(options: dict[str, Any]) -> bool:
@@ -47,14 +54,19 @@ def supported(options: dict[str, Any]) -> bool:
 
 @functools.cache
 def compiler_options() -> dict[str, Any]:
-    """The options every lightfit program is compiled with: `DEFAULT_OPTIONS` where this jaxlib supports
-    them and ``$LIGHTFIT_XLA_OPTIONS`` is not ``off``, else none (``{}``). Settled once per process."""
+    """The options every lightfit program is compiled with, as ``$LIGHTFIT_XLA_OPTIONS`` chooses:
+    `DEFAULT_OPTIONS` (unset or ``default``) or `FAST_COMPILE_OPTIONS` (``fast-compile``) where this jaxlib
+    supports them, else none (``{}``, also for ``off``). Settled once per process."""
     choice = os.environ.get(OPTIONS_ENV, "default").strip().lower()
     if choice in OFF_WORDS:
         return {}
-    if choice not in {"", "default", "on", "1", "true", "yes"}:
-        raise ValueError(f"${OPTIONS_ENV}: expected 'default' or 'off', got {choice!r}")
-    return dict(DEFAULT_OPTIONS) if supported(DEFAULT_OPTIONS) else {}
+    if choice in _DEFAULT_WORDS:
+        wanted = DEFAULT_OPTIONS
+    elif choice == "fast-compile":
+        wanted = FAST_COMPILE_OPTIONS
+    else:
+        raise ValueError(f"${OPTIONS_ENV}: expected 'default', 'fast-compile' or 'off', got {choice!r}")
+    return dict(wanted) if supported(wanted) else {}
 
 
 try:  # whether no transformation is tracing: JAX accepts compiler options only on a top-level jit
@@ -80,10 +92,13 @@ LARGE_ARRAY = 1 << 16
 
 def options_for(args, kwargs) -> dict[str, Any]:
     """The compiler options of a call with these arguments: `compiler_options`, or none (XLA's defaults)
-    when one of its arrays has `LARGE_ARRAY` elements or more."""
+    when one of its arrays has `LARGE_ARRAY` elements or more (except under ``fast-compile``, which asks
+    for fast compilation whatever the size)."""
     options = compiler_options()
-    if options and any(getattr(leaf, "size", 0) >= LARGE_ARRAY for leaf in jax.tree_util.tree_leaves(
-            (args, kwargs)) if hasattr(leaf, "shape")):
+    if not options or options == FAST_COMPILE_OPTIONS:
+        return options
+    if any(getattr(leaf, "size", 0) >= LARGE_ARRAY for leaf in jax.tree_util.tree_leaves((args, kwargs))
+           if hasattr(leaf, "shape")):
         return {}
     return options
 

@@ -78,6 +78,13 @@ settings.load_profile("lightfit")
 # cache in subprocesses with folders of their own.
 CACHE_ENV = "LIGHTFIT_TEST_JAX_CACHE"
 os.environ["LIGHTFIT_CACHE_DIR"] = "off"
+
+# The suite compiles far more than it runs (each program runs a few times), so its programs, in-process and
+# in the command's subprocesses, are compiled with ``LIGHTFIT_XLA_OPTIONS=fast-compile`` (`lightfit.compiler`:
+# no LLVM optimization of the kernels; same programs, ~40% less compile time, a third less suite time on
+# 2 cores). Set it beforehand to test another choice; tests/test_compiler.py checks that the shipped default
+# options give the same fit.
+os.environ.setdefault("LIGHTFIT_XLA_OPTIONS", "fast-compile")
 if CACHE_ENV not in os.environ:
     _made_cache = tempfile.mkdtemp(prefix="lightfit-test-jax-cache-")
     os.environ[CACHE_ENV] = _made_cache
