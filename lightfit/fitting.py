@@ -181,12 +181,28 @@ def engine_input(problem: Problem, free: FreeParameters, *, initial_rig: LightRi
                                 "but carries no visibility; fit it with lightfit.fitting.fit_shadowed(mesh, "
                                 "problem, ...) (lf.fit and lf.fit_observations do), or build it with "
                                 "shadows off")
-    rig = template_rig(free.kinds, initial_rig=initial_rig, templates=templates, environment=free.environment)
     dtype = problem.observed.dtype
-    # Host arrays (NumPy): the program's call transfers them with the problem, no eager dispatch per leaf.
-    rig = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype) if np.issubdtype(_dtype_of(x), np.floating)
-                                 else x, rig)
+    if initial_rig is None and (templates is None or all(t is None for t in templates)):
+        rig = _default_template(tuple(free.kinds), free.environment, np.dtype(dtype))
+    else:
+        rig = _host_floats(template_rig(free.kinds, initial_rig=initial_rig, templates=templates,
+                                        environment=free.environment), dtype)
     return EngineInput(problem, rig, np.asarray(initial_rig is not None), NoiseParameters.of(noise, dtype))
+
+
+def _host_floats(tree, dtype):
+    """Float leaves as host arrays (NumPy) of ``dtype``: the program's call transfers them with the problem,
+    no eager dispatch per leaf."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, dtype) if np.issubdtype(_dtype_of(x), np.floating)
+                                  else x, tree)
+
+
+@functools.lru_cache(maxsize=64)
+def _default_template(kinds: tuple[str, ...], environment: int | None, dtype: np.dtype) -> LightRig:
+    """`template_rig` of ``kinds`` without a guess or templates, as host arrays: the same for every member of
+    a batch, so made once (building lights dispatches a few device operations per leaf: ~0.5 ms a member on
+    a CPU, more on a GPU). Modules are immutable: sharing one is safe."""
+    return _host_floats(template_rig(kinds, environment=environment), dtype)
 
 
 # ------------------------------------------------------------------------------------------ batches
@@ -222,6 +238,13 @@ def _batch_size(count: int, devices: int) -> int:
     return -(-size // devices) * devices
 
 
+@jax.jit  # data movement only: no use for lightfit's compiler options or its program store
+def _stack(members: list[EngineInput]) -> EngineInput:
+    """The members stacked along a new leading axis, in one dispatch (``jnp.stack`` leaf by leaf dispatches
+    once per member and leaf: 45 vs 6 ms for 64 members of 64², 2-core CPU)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members)
+
+
 def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOptions, devices) -> dict:
     """One compiled call for a group: host NumPy leaves of the real members' `EngineOutput` (and centers)."""
     size = _batch_size(len(members), len(devices))
@@ -229,8 +252,7 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
         out = jax.device_get(fit_one(members[0], free, options.for_engine()))
     else:
         padded = members + [members[0]] * (size - len(members))
-        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
-        out = jax.device_get(fit_on_devices(stacked, free, options.for_engine(), devices))
+        out = jax.device_get(fit_on_devices(_stack(padded), free, options.for_engine(), devices))
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
     return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
 

@@ -17,7 +17,6 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from lightfit.compiler import jit
@@ -297,7 +296,7 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
         chi2 = reduced = 0.0
         rig, material = _finite_tree((rig, material))
         flags = ("the residuals or their Jacobian are not finite at the solution: nothing is constrained",)
-    rig, material = jax.tree_util.tree_map(jnp.asarray, (rig, material))
+    rig, material = jax.device_put((rig, material))  # one call for every leaf (not one transfer per leaf)
     return FitResult(
         rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,
         covariance=covariance, correlation=correlation, direction_std_deg=_direction_std(names, std, free),
