@@ -29,7 +29,8 @@ is given the material with n = 10 (shininess free, its closed-form ladder starts
   ``LIGHTFIT_CACHE_DIR`` set to an empty temporary folder and `lightfit.cache.enable_compilation_cache`
   called first (cold), then again with the same folder (warm); first with ``LIGHTFIT_PROGRAM_STORE=off``
   (warm: the compiled executables from the cache, every program traced, as before
-  `lightfit.program_store`), then with the store in a folder of its own (warm: the traced programs too).
+  `lightfit.program_store`), then with the store in a folder of its own (warm: the traced programs too),
+  then the store with ``LIGHTFIT_XLA_OPTIONS=fast-compile`` (`lightfit.compiler`).
 * ``batch``: B captures of 64² (same mesh, camera and material; per member a random light direction within
   40 deg of the camera and its own noise), ``lightfit.fit_batch`` in steady state (median of repeats, the
   first call apart): fits/s = B / wall time, with the engine and host parts.
@@ -331,17 +332,19 @@ def part_fresh(args, rows: list, log) -> None:
     # `lightfit.program_store`: compiled executables from the cache, every program traced), the baseline of
     # the same run; then with it in another folder (warm: the traced programs from it too). A cache filled
     # with the store holds the executables of the stored programs' calls, not those of the traced ones.
-    for store in ("off", "on"):
+    # Last, the store with ``LIGHTFIT_XLA_OPTIONS=fast-compile`` (`lightfit.compiler`: no LLVM optimization,
+    # for a process that compiles more than it runs).
+    for store, xla in (("off", "default"), ("on", "default"), ("on", "fast-compile")):
         with tempfile.TemporaryDirectory(prefix="lightfit-cache-") as cache:
             for phase in ("cold", "warm"):
-                _fresh_child(args, rows, log, code, cache, store, phase)
+                _fresh_child(args, rows, log, code, cache, store, phase, xla)
 
 
-def _fresh_child(args, rows: list, log, code: str, cache: str, store: str, phase: str) -> None:
+def _fresh_child(args, rows: list, log, code: str, cache: str, store: str, phase: str, xla: str) -> None:
     started = time.perf_counter()
     done = subprocess.run(
         [sys.executable, "-c", code],
-        env=_child_env(LIGHTFIT_CACHE_DIR=cache, LIGHTFIT_PROGRAM_STORE=store),
+        env=_child_env(LIGHTFIT_CACHE_DIR=cache, LIGHTFIT_PROGRAM_STORE=store, LIGHTFIT_XLA_OPTIONS=xla),
         capture_output=True,
         text=True,
         timeout=args.child_timeout,
@@ -360,6 +363,7 @@ def _fresh_child(args, rows: list, log, code: str, cache: str, store: str, phase
             "part": "fresh",
             "phase": phase,
             "program_store": store,
+            "xla_options": xla,
             "size": args.fresh_size,
             "wall_s": wall,
             "import_s": inner.get("import_s"),
@@ -372,7 +376,7 @@ def _fresh_child(args, rows: list, log, code: str, cache: str, store: str, phase
         }
     )
     log(
-        f"[fresh {phase}, program store {store}] process wall {wall:.2f} s "
+        f"[fresh {phase}, program store {store}, xla options {xla}] process wall {wall:.2f} s "
         f"(import {inner.get('import_s', float('nan')):.2f} s, "
         f"first fit {inner.get('fit_s', float('nan')):.2f} s), cache files {entries}, stored "
         f"programs {programs}"
@@ -538,6 +542,7 @@ WHOLE_COLUMNS = [
 FRESH_COLUMNS = [
     ("phase", "cache"),
     ("program_store", "program store"),
+    ("xla_options", "xla options"),
     ("size", "size"),
     ("wall_s", "process wall s"),
     ("import_s", "import s"),
