@@ -33,7 +33,8 @@ is given the material with n = 10 (shininess free, its closed-form ladder starts
   then the store with ``LIGHTFIT_XLA_OPTIONS=fast-compile`` (`lightfit.compiler`).
 * ``batch``: B captures of 64² (same mesh, camera and material; per member a random light direction within
   40 deg of the camera and its own noise), ``lightfit.fit_batch`` in steady state (median of repeats, the
-  first call apart): fits/s = B / wall time, with the engine and host parts.
+  first call apart): fits/s = B / wall time, with the engine and host parts (words: the results;
+  member inputs: the rest, each member's engine input and the grouping).
 * ``suite`` (``--suite``): ``lightfit fit DIR... --no-plots --quiet`` over the data_synth suite
   (``data_synth.suite.write_suite``, 14 captures; ``--suite-tier`` to choose tiers) as a subprocess, cold
   (empty ``--cache-dir``) then warm (same folder).
@@ -429,6 +430,8 @@ def part_batch(args, rows: list, log) -> None:
             "fits_per_s": count / wall,
             "engine_s": stats.solve_s,
             "words_s": stats.assess_s,
+            # the rest of the wall time: each member's engine input and the grouping (host work)
+            "inputs_s": max(timed[-1][0] - stats.solve_s - stats.assess_s, 0.0),
             "engine_fits_per_s": count / max(stats.solve_s, 1e-12),
             "success": sum(bool(r.success) for r in ok) / count,
             "dir_err_median_deg": float(np.median(errors)) if errors else None,
@@ -562,6 +565,7 @@ BATCH_COLUMNS = [
     ("engine_s", "engine s"),
     ("engine_fits_per_s", "engine fits/s"),
     ("words_s", "words s"),
+    ("inputs_s", "member inputs s"),
     ("success", "success"),
     ("dir_err_median_deg", "dir err median °"),
     ("dir_err_max_deg", "dir err max °"),
