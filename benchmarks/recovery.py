@@ -12,7 +12,9 @@ and on purpose some near the terminator (80-88 degrees) and some on the same sid
 Per scene it records the chi-square of the fit and of the true rig, both with weights from the noise model at
 the true image (so they are comparable), and calls the fit *global* when ``chi2_fit - chi2_true`` is within
 the 99.9% quantile of a chi-square with as many degrees of freedom as fitted parameters; errors are in units
-of the reported standard errors. A *wrong success* is a fit reported as success that is not global.
+of the reported standard errors. A *wrong success* is a fit reported as success that is not global. In scenes
+with cast shadows both rigs are scored on the same rows, without the pixels on either rig's shadow edges
+(``shadow_edge_pixels``; `_scored_problems` says why).
 
 Torus and blob cast shadows that the model (without the shadows effect) does not simulate: their fits may be
 honestly inadequate; they still count for the global-basin fraction (the true rig is scored by the same
@@ -145,17 +147,24 @@ def _matching(fitted, truth, center) -> tuple[int, ...]:
     return best
 
 
-def _with_shadows(problem, mesh, rig):
-    """``problem`` with every light's cast-shadow visibility for ``rig`` (host step) when its effects trace
-    shadows; unchanged otherwise (shading a shadowed problem without visibility is an error)."""
+def _scored_problems(problem, mesh, truth_rig, fitted_rig, margin_deg: float):
+    """The problems on which the true and the fitted rig are scored, and how many real pixels both leave
+    out. Without cast shadows: ``problem`` twice. With them (non-convex scenes), each rig shaded with its own
+    lights' visibility (`lightfit.fitting.shadow_state`), on the same rows: the pixels whose visibility
+    flips within ``margin_deg`` of *either* rig are left out of both, as the fit leaves out its own
+    rig's. Visibility is binary, so a pixel on a shadow edge that a 0.06 degree move flips adds its whole
+    lit intensity to the chi-square (hundreds of noise variances): scored on every pixel, a fit within
+    0.1 degree of the truth measured 1788 above it (scene 158)."""
     if not problem.effects.shadows:
-        return problem
-    import equinox as eqx
+        return problem, problem, 0
+    from lightfit.fitting import shadow_state, with_shadow_state
 
-    from lightfit.shadows import with_visibility
-
-    gbuffer = with_visibility(problem.gbuffer, mesh, rig, vertices=problem.effects.shading == "vertex")
-    return eqx.tree_at(lambda p: p.gbuffer, problem, gbuffer)
+    valid = np.asarray(problem.valid)
+    truth_visibility, truth_keep = shadow_state(mesh, problem, truth_rig, valid, margin_deg)
+    fitted_visibility, fitted_keep = shadow_state(mesh, problem, fitted_rig, valid, margin_deg)
+    keep = truth_keep & fitted_keep
+    return (with_shadow_state(problem, truth_visibility, keep),
+            with_shadow_state(problem, fitted_visibility, keep), int(valid.sum() - keep.sum()))
 
 
 @functools.cache
@@ -215,14 +224,15 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
         again = time.perf_counter()
         solve(problem, free, options=options, noise=synth.noise, templates=templates, held=held)
         steady_fit_s = time.perf_counter() - again
-    # Both chi-squares with the weights of the noise model at the true image; with cast shadows (non-convex
-    # scenes) each rig is shaded with its own lights' visibility, as the fit shades its solution.
-    truth_problem = _with_shadows(problem, synth.mesh, truth_rig)
+    # Both chi-squares with the weights of the noise model at the true image, on the same rows; with cast
+    # shadows (non-convex scenes) each rig is shaded with its own lights' visibility, as the fit shades its
+    # solution, and the shadow-edge pixels of either rig are left out of both (`_scored_problems`).
+    truth_problem, fitted_problem, edge_pixels = _scored_problems(problem, synth.mesh, truth_rig, result.rig,
+                                                                  options.shadow_margin_deg)
     weights = NoiseParameters.of(synth.noise, problem.observed.dtype).weights_at(truth_problem, truth_rig,
                                                                                   truth_material)
     chi2_true = _chi2_at(truth_problem.with_weights(weights), free, truth_rig, truth_material)
-    chi2_fit = _chi2_at(_with_shadows(problem, synth.mesh, result.rig).with_weights(weights), free,
-                        result.rig, result.material)
+    chi2_fit = _chi2_at(fitted_problem.with_weights(weights), free, result.rig, result.material)
     p = len(result.names)
     threshold = float(chi2_quantile_999(p))
     global_basin = bool(chi2_fit - chi2_true <= threshold)
@@ -248,7 +258,8 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
     return dict(index=case.index, scene=case.scene, kinds="+".join(kinds), lights=len(kinds),
                 placements=case.placement_notes, specular=case.specular, shininess=round(case.shininess, 3),
                 views=case.views, bits=case.bits, size=case.size, pixels=problem.num_used,
-                success=result.success, status=result.status, reduced_chi2=result.reduced_chi2,
+                shadow_edge_pixels=edge_pixels, success=result.success, status=result.status,
+                reduced_chi2=result.reduced_chi2,
                 misfit=result.misfit_ratio, chi2_fit=chi2_fit, chi2_true=chi2_true,
                 delta_chi2=chi2_fit - chi2_true, threshold=threshold,
                 global_basin=global_basin, wrong_success=bool(result.success and not global_basin),
