@@ -63,16 +63,22 @@ def best_rotation_residual(estimated, true):
     return float(np.mean(angle_deg(estimated @ rotation.T, true)))
 
 
+def baseline_pixels(y):
+    """The baseline's pixels of one image's ``(P, 3)`` mask values: all but the brightest 5% and the
+    darkest 30% (by the mean of the channels)."""
+    gray = y.mean(axis=1)
+    low, high = np.quantile(gray, [0.30, 0.95])
+    return (gray > low) & (gray < high)
+
+
 def lambertian_baseline(capture):
-    """Plain least squares per image on every mask pixel but the brightest 5% and darkest 30%."""
+    """Plain least squares per image on `baseline_pixels`."""
     mask = capture.normal_map.mask
     normals = capture.normal_map.normals[mask]
     directions, intensities = [], []
     for view in capture.views:
         y = capture.linear_pixels(view)[mask].astype(np.float64)
-        gray = y.mean(axis=1)
-        low, high = np.quantile(gray, [0.30, 0.95])
-        keep = (gray > low) & (gray < high)
+        keep = baseline_pixels(y)
         b = np.linalg.lstsq(normals[keep], y[keep], rcond=None)[0]
         total = b.sum(axis=1)
         directions.append(total / np.linalg.norm(total))
@@ -82,7 +88,7 @@ def lambertian_baseline(capture):
 
 def intensities_at_directions(capture, directions):
     """Per image and channel the least-squares intensity ``E`` of ``y = E (n . l)`` with the direction held
-    at ``directions[k]`` (the baseline's pixels: brightest 5% and darkest 30% out): how well intensities can
+    at ``directions[k]`` (on `baseline_pixels`): how well intensities can
     agree with the calibrated ones once the direction is right, i.e. the floor the shading model and the
     dataset's own calibration leave."""
     mask = capture.normal_map.mask
@@ -90,9 +96,7 @@ def intensities_at_directions(capture, directions):
     intensities = []
     for view, direction in zip(capture.views, directions, strict=True):
         y = capture.linear_pixels(view)[mask].astype(np.float64)
-        gray = y.mean(axis=1)
-        low, high = np.quantile(gray, [0.30, 0.95])
-        keep = (gray > low) & (gray < high)
+        keep = baseline_pixels(y)
         shading = np.clip(normals[keep] @ np.asarray(direction, np.float64), 0.0, None)
         intensities.append(shading @ y[keep] / max(float(shading @ shading), 1e-12))
     return np.array(intensities)
