@@ -23,12 +23,16 @@ How it works, and why:
    face (the ``(F + 1, 10)`` table, 40 in float32); 1M faces peak at ~150 MiB with a float64 table (740
    MiB before this scheme). The work items hold ``P`` (face, tile) pairs in at most
    ``P / triangles_per_item + T`` items (``T`` tiles touched), and ``P <= 4 F`` when faces are smaller than a
-   tile; batching pads the item count to a power of two, at most ``2 (N + items_per_batch)``. The item count
+   tile; batching pads the item count to ``2^k`` or ``3 * 2^k`` batches, at most ``1.5 (N + items_per_batch)``
+   (a view of fewer items than a batch: one batch of the next power of two). The item count
    depends on the data, which is why this step is not inside ``jit``; rasterization is not differentiated.
 2. **Coverage and z-buffer (jit).** For every work item, every pixel of its tile is tested against its
    triangles. The test is exact ray-triangle intersection in camera space: for the pixel ray ``d = K^-1 (u, v,
    1)``, the three numbers ``w_i = d . (v_j x v_k)`` are proportional to the perspective-correct barycentrics,
-   the hit is inside when they share a sign, and the depth is ``z = v0 . (v1 x v2) / sum(w)``. Work items are
+   the hit is inside when they share a sign, and the depth is ``z = v0 . (v1 x v2) / sum(w)``. In front of the
+   camera ``sum(w)`` has the sign of ``det = v0 . (v1 x v2)``, so the host stores each plane times that sign,
+   as the coefficients of ``w`` in pixel coordinates (``w = u A + v B + C``, float64 then the table's dtype),
+   and ``|det|``: the test is three ``w >= 0`` and two multiply-adds per plane and pixel. Work items are
    processed in fixed-size batches with ``lax.map``, so peak memory is bounded by the batch, not the mesh.
    A scatter-min builds the z-buffer; exact depth ties (shared edges) go to the smaller triangle id,
    within a work item as across items, so the result does not depend on the binning.
@@ -222,6 +226,17 @@ def _screen_bounds(xyz, corners, K: np.ndarray, near: float):
     return bounds, any_front
 
 
+def _pixel_coefficients(planes, K_inv: np.ndarray) -> list:
+    """Each plane ``n`` (three coordinate arrays per plane, planes laid end to end) as the coefficients
+    ``(A, B, C)`` of ``w = d . n = c A + r B + C`` at pixel ``(c, r)`` (``d = K^-1 (c, r, 1)``): ``A = K^-1[:,
+    0] . n``, ``B = K^-1[:, 1] . n``, ``C = K^-1[:, 2] . n``, laid out the same way."""
+    out = []
+    for j in range(len(planes) // 3):
+        n = planes[3 * j:3 * j + 3]
+        out += [K_inv[0, i] * n[0] + K_inv[1, i] * n[1] + K_inv[2, i] * n[2] for i in range(3)]
+    return out
+
+
 # Margin of the "surely outside" test, relative to the scale of each edge function (see
 # `_may_cover_a_center`): ~100x the float32 round-off of the z-buffer's own test, ~0.01 px at f ~ 500 px.
 _OUTSIDE_MARGIN = 1e-5
@@ -241,12 +256,12 @@ def _may_cover_a_center(planes, col0, col1, row0, row1, K: np.ndarray) -> np.nda
     # w_j at pixel (c, r) is c A_j + r B_j + C_j; a_k grows with c, r >= 0, so the margin at the box's far
     # corner bounds the margins at all its centers.
     a = [col1 * abs(K_inv[k, 0]) + row1 * abs(K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
+    coefficients = _pixel_coefficients(planes, K_inv)
     edges = []
     for j in range(3):
         n = planes[3 * j:3 * j + 3]
-        coefficients = [K_inv[0, i] * n[0] + K_inv[1, i] * n[1] + K_inv[2, i] * n[2] for i in range(3)]
         margin = _OUTSIDE_MARGIN * (a[0] * np.abs(n[0]) + a[1] * np.abs(n[1]) + a[2] * np.abs(n[2]))
-        edges.append((*coefficients, margin))
+        edges.append((*coefficients[3 * j:3 * j + 3], margin))
     maybe = (col1 - col0 > 1) | (row1 - row0 > 1)
     for cols in (col0, col1):
         for rows in (row0, row1):
@@ -281,13 +296,18 @@ def _setup_faces(xyz, corners, K: np.ndarray, near: float, cull_backfaces: bool,
     keep = det != 0
     if cull_backfaces:
         keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
-    columns = (*n12, *_cross(p2, p0), *_cross(p0, p1), det)
+    planes = (*n12, *_cross(p2, p0), *_cross(p0, p1))
     # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
     # most 2 x 2) centers in their box, so that the z-buffer does not test them.
-    keep &= _may_cover_a_center(columns[:9], col0, col1, row0, row1, K)
+    keep &= _may_cover_a_center(planes, col0, col1, row0, row1, K)
+    # The table: each plane as its coefficients in pixel coordinates, times the sign of det, and |det|. In
+    # front of the camera sum(w) has the sign of det, so the z-buffer's test is three w >= 0 (module
+    # docstring); a shared edge's coefficients stay exact negatives of each other (watertight).
+    sign = np.sign(det[keep])
+    columns = [sign * c[keep] for c in _pixel_coefficients(planes, np.linalg.inv(K))] + [np.abs(det[keep])]
     rows = np.empty((int(keep.sum()), 10))
     for k, column in enumerate(columns):
-        rows[:, k] = column[keep]
+        rows[:, k] = column
     return ids[keep], tuple(x[keep].astype(np.int64) for x in (col0, col1, row0, row1)), rows
 
 
@@ -319,7 +339,8 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
         ids, box, rows = _setup_faces(xyz, corners, K, near, cull_backfaces, width, height)
         ids += start
         table[ids, :10] = rows
-        if depth is not None:  # sum_i z_i n_i: the depth interpolated with the barycentrics is d.m / sum(w)
+        if depth is not None:  # m = sum_i z_i n_i (pixel coefficients, signed like the rows): the depth
+            # interpolated with the barycentrics is d.m / sum(w)
             z = depth[chunk[ids - start]]  # (n, 3)
             table[ids, 10:13] = sum(z[:, [i]] * rows[:, 3 * i:3 * i + 3] for i in range(3))
         parts.append((ids, *box))
@@ -363,16 +384,25 @@ def _bin_triangles(mesh: Mesh, camera: Camera, near: float, cull_backfaces: bool
     return item_tile, item_tris, table
 
 
+def _bucket(count: int) -> int:
+    """The smallest of 1, 2, 3, 4, 6, 8, 12, ... (``2^k``, ``3 * 2^k``) at least ``count``: at most 1.5x."""
+    power = 1 << max(0, int(np.ceil(np.log2(count))))
+    return 3 * power // 4 if power >= 4 and 3 * power // 4 >= count else power
+
+
 def _batched_items(item_tile: np.ndarray, item_tris: np.ndarray, n_faces: int, items_per_batch: int):
-    """Work items as int32 batches ``(NB, B)`` and ``(NB, B, C)``, ``NB`` padded to a power of two (so
-    that similar views reuse one compilation); padding and empty slots point at the zero row ``n_faces``."""
-    n_batches = 1 << int(np.ceil(np.log2(-(-len(item_tile) // items_per_batch))))
-    padded = n_batches * items_per_batch
+    """Work items as int32 batches ``(NB, B)`` and ``(NB, B, C)``: ``B`` is ``items_per_batch``, or the power
+    of two at least the item count when that is smaller (a small view tests no empty batch), and ``NB`` is
+    padded to `_bucket` (so that similar views reuse one compilation); padding and empty slots point at the
+    zero row ``n_faces``."""
+    per_batch = min(items_per_batch, 1 << max(4, int(np.ceil(np.log2(len(item_tile))))))
+    n_batches = _bucket(-(-len(item_tile) // per_batch))
+    padded = n_batches * per_batch
     tiles = np.zeros(padded, np.int32)
     tiles[:len(item_tile)] = item_tile
     tris = np.full((padded, item_tris.shape[1]), n_faces, np.int32)
     tris[:len(item_tris)] = np.where(item_tris < 0, n_faces, item_tris)
-    return tiles.reshape(n_batches, items_per_batch), tris.reshape(n_batches, items_per_batch, -1)
+    return tiles.reshape(n_batches, per_batch), tris.reshape(n_batches, per_batch, -1)
 
 
 # ------------------------------------------------------------------------------------------------ kernels
@@ -384,34 +414,42 @@ def _pixel_rays(K_inv: Array, rows: Array, cols: Array) -> Array:
 
 
 @jit(static_argnames=("width", "height", "tile_size", "near", "orthographic"))
-def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 T"],
-             K_inv: Float[Array, "3 3"], *, width: int, height: int, tile_size: int, near: float,
-             orthographic: bool = False):
-    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``'s last row is an all-zero pad.
+def _zbuffer(item_tile: Int[Array, "NB B"], item_tris: Int[Array, "NB B C"], table: Float[Array, "F1 T"], *,
+             width: int, height: int, tile_size: int, near: float, orthographic: bool = False):
+    """Visible triangle per pixel, ``(H * W,)``, -1 where none. ``table``: per face the pixel coefficients
+    ``(A_j, B_j, C_j)`` of its three planes and ``|det|`` (`_setup_faces`), its last row an all-zero pad.
     Orthographic: the depth is the lifted triangle's depth plane (table columns 10-12), no near plane."""
     tiles_x = -(-width // tile_size)
     local = jnp.arange(tile_size * tile_size)
     local_row, local_col = local // tile_size, local % tile_size
     n_pixels = width * height
     no_id = jnp.iinfo(jnp.int32).max
+    dtype = table.dtype
+    # Pixel coordinates within the tile: w = c A + r B + C is evaluated as (c - c0) A + (r - r0) B + C' with
+    # C' = C + c0 A + r0 B per item and face, two multiply-adds per plane and pixel.
+    local_c, local_r = local_col.astype(dtype)[None, :, None], local_row.astype(dtype)[None, :, None]
 
     def batch(args):
         tile_ids, tris = args  # (B,), (B, C)
-        rows = (tile_ids // tiles_x)[:, None] * tile_size + local_row  # (B, P)
-        cols = (tile_ids % tiles_x)[:, None] * tile_size + local_col
+        row0, col0 = (tile_ids // tiles_x) * tile_size, (tile_ids % tiles_x) * tile_size
+        rows, cols = row0[:, None] + local_row, col0[:, None] + local_col  # (B, P)
         on_image = (rows < height) & (cols < width)
-        rays = _pixel_rays(K_inv, rows.astype(K_inv.dtype), cols.astype(K_inv.dtype))  # (B, P, 3)
-        data = table[tris]  # (B, C, 10); index -1 picks the pad row
-        planes = data[..., :9].reshape(data.shape[:2] + (3, 3))
-        w = jnp.einsum("bpk,bcjk->bpcj", rays, planes)  # (B, P, C, 3)
-        w_sum = jnp.sum(w, axis=-1)
+        data = table[tris]  # (B, C, T); the pad row for empty slots
+        origin_c, origin_r = col0.astype(dtype)[:, None], row0.astype(dtype)[:, None]  # (B, 1)
+
+        def plane(k):  # (B, P, C): w of coefficients k, k + 1, k + 2 at every pixel of the tile
+            a, b, c = data[..., k], data[..., k + 1], data[..., k + 2]
+            return local_c * a[:, None] + local_r * b[:, None] + (c + origin_c * a + origin_r * b)[:, None]
+
+        w0, w1, w2 = plane(0), plane(3), plane(6)
+        w_sum = w0 + w1 + w2
         if orthographic:
-            depth = safe_divide(jnp.einsum("bpk,bck->bpc", rays, data[..., 10:13]), w_sum)
+            depth = safe_divide(plane(10), w_sum)
             in_front = True
         else:
             depth = safe_divide(data[:, None, :, 9], w_sum)
             in_front = depth > near
-        inside = jnp.all(w * jnp.sign(w_sum)[..., None] >= 0, axis=-1) & (w_sum != 0) & in_front
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (w_sum > 0) & in_front
         depth = jnp.where(inside & on_image[..., None], depth, jnp.inf)
         best_depth = jnp.min(depth, axis=-1)
         # Exact ties go to the smaller id, within an item as across items: the result does not depend on how
@@ -543,9 +581,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, smooth_normals: bool = True, cull_b
     else:
         tiles, tris = _batched_items(item_tile, item_tris, table.shape[0] - 1, items_per_batch)
         visible = _zbuffer(
-            jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), jnp.linalg.inv(camera.K).astype(dtype),
-            width=camera.width, height=camera.height, tile_size=tile_size, near=float(near),
-            orthographic=camera.orthographic)
+            jnp.asarray(tiles), jnp.asarray(tris), jnp.asarray(table), width=camera.width,
+            height=camera.height, tile_size=tile_size, near=float(near), orthographic=camera.orthographic)
     return _attributes(mesh, camera, visible, smooth_normals=smooth_normals)
 
 
