@@ -29,6 +29,7 @@ deviations from 0 and from full scale the two agree to float precision.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import equinox as eqx
@@ -40,9 +41,9 @@ from jaxtyping import Array, Bool, Float, Int
 from lightfit.compiler import jit
 from lightfit.effects import Effects
 from lightfit.numerics import clipped_normal_mean, clipped_normal_mean_and_slope, safe_divide
-from lightfit.raster import GBuffer, rasterize, silhouette_band
+from lightfit.raster import GBuffer, rasterize, silhouette_band_of
 from lightfit.scene import AmbientLight, Camera, InvalidSceneError, LightRig, Material, Mesh
-from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear_np
+from lightfit.sensor import NoiseModel, Sensor, srgb_to_linear
 from lightfit.shading import environment_basis, shade, shade_ambient, shade_light
 
 # The smallest pixel bucket; above it, four buckets per octave (1, 1.25, 1.5, 1.75 times a power of two).
@@ -134,17 +135,27 @@ class Problem(eqx.Module):
 
 @dataclasses.dataclass(frozen=True)
 class PixelLayout:
-    """Where the problem's pixels sit in the views' images (host data, for reports and plots): view ``v``'s
-    pixels are rows ``offsets[v] : offsets[v] + len(pixel_index[v])`` of the problem."""
+    """Where the problem's pixels sit in the views' images (for reports and plots): view ``v``'s pixels are
+    rows ``offsets[v] : offsets[v] + counts[v]`` of the problem, at flat indices ``pixel_index[v]`` into its
+    ``H * W`` (read from the device when first asked for)."""
 
     heights: tuple[int, ...]
     widths: tuple[int, ...]
-    pixel_index: tuple[np.ndarray, ...]  # flat indices into H * W, per view
+    counts: tuple[int, ...]
     names: tuple[str, ...]
+    rows: Int[Array, " P"]  # per problem row, its flat index into the images laid end to end
 
     @property
     def offsets(self) -> tuple[int, ...]:
-        return tuple(int(x) for x in np.cumsum([0] + [len(i) for i in self.pixel_index])[:-1])
+        return tuple(int(x) for x in np.cumsum([0, *self.counts])[:-1])
+
+    @functools.cached_property
+    def pixel_index(self) -> tuple[np.ndarray, ...]:
+        """Per view, the flat indices into its ``H * W`` of its rows (host, int64)."""
+        rows = np.asarray(self.rows, np.int64)
+        starts = np.cumsum([0] + [h * w for h, w in zip(self.heights, self.widths, strict=True)])
+        return tuple(rows[o:o + c] - start for o, c, start in zip(self.offsets, self.counts, starts,
+                                                                   strict=False))
 
 
 def scene_bounds(mesh: Mesh) -> tuple[np.ndarray, float]:
@@ -157,11 +168,6 @@ def scene_bounds(mesh: Mesh) -> tuple[np.ndarray, float]:
 def scene_radius(mesh: Mesh) -> float:
     """Radius of the mesh's bounding sphere about its bounding-box center (host)."""
     return scene_bounds(mesh)[1]
-
-
-def to_linear(pixels: np.ndarray, sensor: Sensor) -> np.ndarray:
-    """Stored pixel values to linear sensor values (host)."""
-    return srgb_to_linear_np(pixels) if sensor.srgb else np.asarray(pixels, dtype=np.float64)
 
 
 @jit(static_argnames=("keep_vertices",))
@@ -186,17 +192,15 @@ def _compact_views(gbuffers: tuple[GBuffer, ...], index: Int[Array, " P"], *, ke
     return GBuffer(mask, depth, triangle_id, barycentrics, vertex_ids, front_facing, surface, vertex_surface)
 
 
-def gbuffer_bounds(gbuffers) -> tuple[np.ndarray, float]:
-    """`scene_bounds` of the foreground points of G-buffers (geometry without a mesh, e.g. a normal map):
-    their bounding-box center ``(3,)`` and bounding-sphere radius (host; radius 1 when all points coincide,
-    as on an orthographic normal map without depth)."""
-    points = np.concatenate([np.asarray(g.surface.position).reshape(-1, 3)[np.asarray(g.mask).reshape(-1)]
-                             for g in gbuffers])
-    if len(points) == 0:
-        return np.zeros(3), 1.0
-    center = 0.5 * (points.min(axis=0) + points.max(axis=0))
-    radius = float(np.max(np.linalg.norm(points - center, axis=1)))
-    return center, radius if radius > 0 else 1.0
+def pixel_bounds(position: Float[Array, "P 3"], valid: Bool[Array, " P"]) -> tuple[Array, Array]:
+    """`scene_bounds` of the points ``position`` where ``valid`` (geometry without a mesh, e.g. a normal map:
+    the pixels the fit uses): their bounding-box center ``(3,)`` and bounding-sphere radius ``()``, 1 when all
+    points coincide (an orthographic normal map without depth). Device code."""
+    low = jnp.min(jnp.where(valid[:, None], position, jnp.inf), axis=0)
+    high = jnp.max(jnp.where(valid[:, None], position, -jnp.inf), axis=0)
+    center = 0.5 * (low + high)
+    radius = jnp.max(jnp.where(valid, jnp.linalg.norm(position - center, axis=-1), 0.0))
+    return center, jnp.where(radius > 0, radius, 1.0)
 
 
 def build_problem(mesh: Mesh | None, material: Material, observations: list[Observation], effects: Effects,
@@ -205,17 +209,22 @@ def build_problem(mesh: Mesh | None, material: Material, observations: list[Obse
                   ) -> tuple[Problem, PixelLayout]:
     """Rasterize every view once and gather the usable pixels into one `Problem`, padded to its bucket.
 
+    The per-pixel work is device code: per view, one program finds the usable pixels and counts them (the
+    counts are the one thing the host reads back: they choose the bucket), then one program per (view shapes,
+    bucket) gathers the pixels, decodes them to linear values and weighs them.
+
     Args:
         mesh: the object, or ``None`` when ``gbuffers`` are given.
-        pixel_fraction: keep this fraction of usable pixels (a random subset, fixed by ``seed``): a knob that
-            trades accuracy for time.
+        pixel_fraction: keep each usable pixel with this probability (a random subset, fixed by ``seed``): a
+            knob that trades accuracy for time.
         gbuffers: per observation, its ``(H, W)`` G-buffer (e.g. `lightfit.raster.gbuffer_from_normal_map`)
             instead of rasterizing ``mesh``.
         edge_band: leave out foreground pixels within this many pixels of the silhouette
             (`lightfit.raster.silhouette_band`): their photo mixes object and background.
 
     Raises:
-        InvalidSceneError: a photo of the wrong shape, or no usable pixel in any view.
+        InvalidSceneError: a photo of the wrong shape, non-finite values on usable pixels, or no usable pixel
+            in any view.
     """
     if not 0 < pixel_fraction <= 1:
         raise InvalidSceneError(f"fit: pixel_fraction must be in (0, 1], got {pixel_fraction}")
@@ -225,76 +234,110 @@ def build_problem(mesh: Mesh | None, material: Material, observations: list[Obse
         raise InvalidSceneError(f"fit: {len(gbuffers)} G-buffers for {len(observations)} observations")
     if gbuffers is not None and effects.shading != "pixel":
         raise InvalidSceneError("fit: geometry without a mesh (a normal map) is shaded per pixel only")
-    rng = np.random.default_rng(seed)
+    dtype = mesh.vertices.dtype if mesh is not None else gbuffers[0].surface.position.dtype
+    keys = jax.random.split(jax.random.PRNGKey(seed), max(len(observations), 1))
     given = gbuffers
-    gbuffers, observed, indices, flat_index = [], [], [], []
-    offset = 0
+    gbuffers, photos, usables, counts = [], [], [], []
     for number, view in enumerate(observations):
         camera = view.camera
         expected = (camera.height, camera.width, 3)
-        if view.pixels.shape != expected:
-            raise InvalidSceneError(f"{view.name}: photo has shape {view.pixels.shape}, "
+        if np.shape(view.pixels) != expected:
+            raise InvalidSceneError(f"{view.name}: photo has shape {np.shape(view.pixels)}, "
                                     f"the camera expects {expected}")
         gbuffer = rasterize(mesh, camera) if given is None else given[number]
         if gbuffer.shape != (camera.height, camera.width):
             raise InvalidSceneError(f"{view.name}: G-buffer has shape {gbuffer.shape}, the camera expects "
                                     f"{(camera.height, camera.width)}")
-        usable = np.array(gbuffer.mask)
-        if edge_band > 0:
-            usable &= ~silhouette_band(usable, edge_band)
-        if view.mask is not None:
-            usable &= np.asarray(view.mask, dtype=bool)
-        saturated = view.saturated if view.saturated is not None else np.any(view.pixels >= 1.0, axis=-1)
-        usable &= ~np.asarray(saturated, dtype=bool)
-        index = np.flatnonzero(usable)
-        if pixel_fraction < 1:
-            keep = max(1, int(round(pixel_fraction * len(index))))
-            index = np.sort(rng.choice(index, size=keep, replace=False)) if len(index) else index
-        values = to_linear(view.pixels, sensor).reshape(-1, 3)[index]
-        if not np.all(np.isfinite(values)):
-            raise InvalidSceneError(f"{view.name}: {int(np.sum(~np.isfinite(values).all(axis=1)))} "
-                                    "foreground pixels are NaN or infinite")
+        photo = jnp.asarray(view.pixels, dtype)
+        usable, count = _usable_pixels(
+            gbuffer.mask, photo, None if view.mask is None else jnp.asarray(view.mask, bool),
+            None if view.saturated is None else jnp.asarray(view.saturated, bool),
+            None if pixel_fraction == 1 else (keys[number], jnp.asarray(pixel_fraction, dtype)),
+            edge_band=edge_band)
         gbuffers.append(gbuffer)
-        observed.append(values)
-        indices.append(index)
-        flat_index.append(index + offset)
-        offset += camera.height * camera.width
-    total = sum(len(index) for index in indices)
+        photos.append(photo)
+        usables.append(usable)
+        counts.append(count)
+    counts = np.asarray(jax.device_get(counts)).reshape(-1, 2)  # (views, (usable, non-finite among them))
+    for view, (_, bad) in zip(observations, counts, strict=True):
+        if bad:
+            raise InvalidSceneError(f"{view.name}: {int(bad)} foreground pixels are NaN or infinite")
+    total = int(counts[:, 0].sum())
     if total == 0:
         raise InvalidSceneError("fit: no usable pixel in any view (object not visible, masked out or "
                                 "saturated)")
     size = pixel_bucket(total)
-    dtype = mesh.vertices.dtype if mesh is not None else gbuffers[0].surface.position.dtype
-    padding = size - total
-    observed_all = np.concatenate(observed + [np.zeros((padding, 3))])
-    valid = np.arange(size) < total
-    if noise is not None:
-        weights = 1.0 / np.sqrt(noise.linear_variance_np(observed_all))
-    else:
-        weights = np.ones_like(observed_all)
-    weights[~valid] = 0.0
-    view_index = np.concatenate([np.full(len(index), number) for number, index in enumerate(indices)]
-                                + [np.full(padding, -1)])
-    index_all = np.concatenate(flat_index + [np.zeros(padding, np.int64)])
-    center, radius = scene_bounds(mesh) if mesh is not None else gbuffer_bounds(gbuffers)
+    variance = None if noise is None else jnp.asarray([noise.gain, noise.read_sigma, noise.quantization_step],
+                                                      dtype)
+    gbuffer, observed, weights, valid, view_index, index, bounds = _gather_pixels(
+        tuple(gbuffers), tuple(photos), tuple(usables), jnp.asarray(total), variance, size=size,
+        srgb=sensor.srgb, noise_srgb=noise is not None and noise.srgb,
+        keep_vertices=effects.shading == "vertex")
+    center, radius = scene_bounds(mesh) if mesh is not None else bounds
     problem = Problem(
-        gbuffer=_compact_views(tuple(gbuffers), jnp.asarray(index_all, jnp.int32),
-                               keep_vertices=effects.shading == "vertex"),
-        observed=jnp.asarray(observed_all, dtype),
-        weights=jnp.asarray(weights, dtype),
-        valid=jnp.asarray(valid),
+        gbuffer=gbuffer,
+        observed=observed,
+        weights=weights,
+        valid=valid,
         exposure=jnp.asarray(sensor.exposure, dtype),
         material=material,
         length_scale=jnp.asarray(radius, dtype),
         center=jnp.asarray(center, dtype),
-        view_index=jnp.asarray(view_index, jnp.int32),
+        view_index=view_index,
         effects=effects,
         noise_known=noise is not None,
     )
     layout = PixelLayout(tuple(v.camera.height for v in observations),
                          tuple(v.camera.width for v in observations),
-                         tuple(indices), tuple(v.name for v in observations))
+                         tuple(int(c) for c in counts[:, 0]), tuple(v.name for v in observations), index)
     return problem, layout
+
+
+@jit(static_argnames=("edge_band",))
+def _usable_pixels(mask: Bool[Array, "H W"], photo: Float[Array, "H W 3"],
+                   view_mask: Bool[Array, "H W"] | None, saturated: Bool[Array, "H W"] | None, subset, *,
+                   edge_band: int):
+    """One view's usable pixels ``(H, W)``: covered, off the silhouette band, inside the user's mask, with no
+    channel saturated (given, or stored at the top code) and, with ``subset = (key, fraction)``, drawn with
+    probability ``fraction``; and ``(2,)`` int: how many, and how many of them hold a non-finite value."""
+    usable = mask
+    if edge_band > 0:
+        usable = usable & ~silhouette_band_of(mask, edge_band)
+    if view_mask is not None:
+        usable = usable & view_mask
+    usable = usable & ~(jnp.any(photo >= 1.0, axis=-1) if saturated is None else saturated)
+    if subset is not None:
+        key, fraction = subset
+        usable = usable & (jax.random.uniform(key, usable.shape, photo.dtype) < fraction)
+    finite = jnp.all(jnp.isfinite(photo), axis=-1)
+    return usable, jnp.stack([jnp.sum(usable), jnp.sum(usable & ~finite)]).astype(jnp.int32)
+
+
+@jit(static_argnames=("size", "srgb", "noise_srgb", "keep_vertices"))
+def _gather_pixels(gbuffers: tuple[GBuffer, ...], photos: tuple, usables: tuple, total: Int[Array, ""],
+                   variance: Float[Array, "3"] | None, *, size: int, srgb: bool, noise_srgb: bool,
+                   keep_vertices: bool):
+    """The usable pixels of all views (images laid end to end, raster order), padded to ``size`` rows: the
+    compacted G-buffer, linear observed values, weights (``1 / sigma`` of the noise model given as ``(gain,
+    read_sigma, quantization_step)``, else 1; 0 on padding), valid rows, view index (-1 on padding) and the
+    flat pixel index of each row (0 on padding), and `pixel_bounds` of the rows (the unit and center of a
+    fit without a mesh)."""
+    index = jnp.nonzero(jnp.concatenate([u.reshape(-1) for u in usables]), size=size, fill_value=0)[0]
+    index = index.astype(jnp.int32)
+    valid = jnp.arange(size) < total
+    stored = jnp.concatenate([p.reshape(-1, 3) for p in photos])[index]
+    observed = jnp.where(valid[:, None], srgb_to_linear(stored) if srgb else stored, 0.0)
+    if variance is None:
+        weights = jnp.ones_like(observed)
+    else:
+        weights = jax.lax.rsqrt(NoiseModel.variance_of(observed, variance[0], variance[1], variance[2],
+                                                       noise_srgb, jnp))
+    weights = jnp.where(valid[:, None], weights, 0.0)
+    ends = np.cumsum([u.size for u in usables])
+    view_index = jnp.where(valid, jnp.searchsorted(jnp.asarray(ends), index, side="right"), -1)
+    gbuffer = _compact_views(gbuffers, index, keep_vertices=keep_vertices)
+    return gbuffer, observed, weights, valid, view_index.astype(jnp.int32), index, \
+        pixel_bounds(gbuffer.surface.position, valid)
 
 
 def _robust_factor(r: jnp.ndarray, loss: str, scale: float) -> jnp.ndarray:

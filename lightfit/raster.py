@@ -676,16 +676,20 @@ def gbuffer_from_normal_map(camera: Camera, normals, mask, *, depth=None, positi
 def silhouette_band(mask, width: int) -> np.ndarray:
     """``(H, W)`` bool: pixels of ``mask`` (the G-buffer's coverage) within ``width`` pixels (Chebyshev
     distance) of an uncovered pixel: the silhouette band, whose photographed values mix object and background
-    (a lens, a pixel filter or a mask drawn on the photo). The image border is not a silhouette. Host NumPy;
-    ``width = 0`` gives an empty band."""
+    (a lens, a pixel filter or a mask drawn on the photo). The image border is not a silhouette. Host arrays
+    (`silhouette_band_of` on the device); ``width = 0`` gives an empty band."""
     mask = np.asarray(mask, bool)
-    band = np.zeros_like(mask)
     if width <= 0:
-        return band
-    outside = np.pad(~mask, width, constant_values=False)
-    height, wide = mask.shape
-    near = np.zeros_like(mask)
-    for dy in range(-width, width + 1):
-        for dx in range(-width, width + 1):
-            near |= outside[width + dy:width + dy + height, width + dx:width + dx + wide]
-    return mask & near
+        return np.zeros_like(mask)
+    return np.asarray(silhouette_band_of(jnp.asarray(mask), width))
+
+
+def silhouette_band_of(mask: Bool[Array, "H W"], width: int) -> Bool[Array, "H W"]:
+    """`silhouette_band` as device code (jit-able; ``width`` static): an uncovered pixel's max over the
+    ``(2 width + 1)^2`` window, the border padded as covered."""
+    if width <= 0:
+        return jnp.zeros_like(mask)
+    outside = (~mask).astype(jnp.int8)
+    near = jax.lax.reduce_window(outside, jnp.int8(0), jax.lax.max, (2 * width + 1, 2 * width + 1), (1, 1),
+                                 ((width, width), (width, width)))
+    return mask & (near > 0)
