@@ -528,6 +528,23 @@ def scoring_subset(problem: Problem, pixels: int = SCORING_PIXELS) -> Problem:
                         every(problem.valid), every(problem.view_index)))
 
 
+def first_round(options: FitOptions, free: FreeParameters) -> int:
+    """How many of the search's starts are always solved: ``n_starts`` with several lights (equally good
+    splits of the light between them, see `solve_from_starts`), else the best one."""
+    return options.n_starts if len(free.kinds) > 1 else 1
+
+
+def scanned_starts(options: FitOptions, free: FreeParameters, problem: Problem, beam: int) -> int:
+    """How many of the search's best starts begin at the shininess their closed-form cost prefers
+    (`lightfit.init.search_starts`' ``scan_shininess``; 0 unless n is free and traced): with several lights
+    every start, the beam ranked after the scan (scanning only the four best at their rungs left recovery
+    scene 94 a wrong success; scanning all eight reached its global basin); with one light the best, the
+    one start solved unless the fit is not adequate."""
+    if not (free.shininess and problem.effects.specular):
+        return 0
+    return beam if len(free.kinds) > 1 else first_round(options, free)
+
+
 def search_width(options: FitOptions, materials: int) -> int:
     """How many starts the search keeps: ``n_starts`` to solve and as many in reserve (solved only while
     the fit is not adequate), and at least one per shininess rung."""
@@ -541,11 +558,12 @@ def select_starts(member: EngineInput, free: FreeParameters, options: FitOptions
     problem, template = scoring_subset(member.problem), member.template
     materials, usable = _shininess_materials(problem, free)
     beam = search_width(options, usable.shape[0])
-    rigs, which, costs = initial.search_starts(problem, template, materials, usable, free.ambient, beam,
-                                               options.n_candidates, options.seed)
+    rigs, found, costs = initial.search_starts(problem, template, materials, usable, free.ambient, beam,
+                                               options.n_candidates, options.seed,
+                                               scan_shininess=scanned_starts(options, free, problem, beam))
     stacked = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]), template, rigs)
     starts_material = jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]),
-                                             problem.material, _take(materials, which))
+                                             problem.material, found)
     ranked = jnp.concatenate([jnp.where(member.use_start, -jnp.inf, jnp.inf)[None], costs])
     order = jnp.argsort(ranked)  # the user's rig first when given, unavailable starts last
     start_costs = jnp.where(jnp.isneginf(ranked[order]), jnp.nan, ranked[order])
@@ -615,7 +633,7 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     # between them (two lights 1 deg apart: one bright, one parked dim 30 deg away, at the same chi-square
     # as a close pair): the first n_starts starts are all solved and the best kept, and the flags judge the
     # split. The reserve (the search's further distinct rigs) is solved only while the fit is not adequate.
-    always = options.n_starts if len(free.kinds) > 1 else 1
+    always = first_round(options, free)
     scoring = scoring_subset(problem)
 
     def moves_from(param, theta):  # best closed-form cost first

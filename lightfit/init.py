@@ -12,7 +12,8 @@
    is linear in every intensity, the ambient term and an SH environment's coefficients (signed: not
    clamped), per channel, so each candidate rig is scored exactly by a small least-squares solve,
    non-negative in the intensities (`nonnegative_solve`). Rigs are built light by light (`search_starts`:
-   matching pursuit with a beam of distinct basins); the best few start the nonlinear solver.
+   matching pursuit with a beam of distinct basins); the best few start the nonlinear solver, with n free
+   each at the best shininess of a finer scan (`SHININESS_SCAN`) for its geometry.
 4. **Exchange moves.** From a solved rig with lights of different kinds, the rigs with two of them swapped
    (`exchange_moves`), scored the same way: the engine solves from them (`lightfit.engine`).
 
@@ -40,6 +41,15 @@ _LAMBERTIAN_ROUNDS = 4
 DISTANCE_LADDER = (1.1, 1.5, 2.5, 5.0, 20.0, 100.0)
 # Shininess values crossed with every candidate geometry when n is free and there is a specular term.
 SHININESS_LADDER = (8.0, 64.0, 512.0)
+# With n free, starts of the search are re-scored at these shininess values too and keep the best
+# (`search_starts`): n - 1 log-spaced by ~1.9x from 0.1 to below the ladder's lowest rung, where the ladder
+# has none although log(n - 1) spans as much as the whole ladder (recovery scene 94, two lights, n = 1.4:
+# the rungs' closed-form costs were 60-80% above the scan's, and started at a rung the fit stopped 70 above
+# the true rig's chi-square and called it a success). Not above: a grid start's lights sit up to ~12 deg off,
+# and a sharper lobe hides a misplaced highlight, so the closed form prefers n = 1000 over the rungs by
+# 0.2-12% for every start of a three-light rig with n = 59 (scene 13), which then lost its global basin.
+SHININESS_SCAN = tuple(float(1.0 + x) for x in np.geomspace(0.1, 1000.0, 15)
+                       if 1.0 + x < SHININESS_LADDER[0] / 1.25)
 # Candidate light directions lie within this angle of the camera side (a light further behind the object
 # lights too little of what the camera sees to be found by a grid).
 SEARCH_CONE_DEG = 150.0
@@ -211,7 +221,7 @@ class _Beam(eqx.Module):
 
 
 def search_starts(problem: Problem, template: LightRig, materials: Material, usable: jnp.ndarray,
-                  fit_ambient: bool, beam: int, directions: int, seed: int):
+                  fit_ambient: bool, beam: int, directions: int, seed: int, scan_shininess: int = 0):
     """Greedy light-by-light search (matching pursuit with a beam) for starts of the nonlinear solve.
 
     Every candidate light is one of `light_direction_table`'s directions (positioned kinds: at every rung of
@@ -220,7 +230,8 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     lights and the ambient term (the image is linear in them), and keeps the ``beam`` best additions that
     are distinct basins (no two rigs whose lights all lie within `BASIN_DEG` and one distance rung of each
     other). Step 0 starts from one empty rig per material (shininess rung) in ``materials`` (``usable``
-    marks the ones to use).
+    marks the ones to use). ``scan_shininess`` (static; n is free): the best that many rigs found are then
+    scored at every `SHININESS_SCAN` value too, and start at the best of those and their own rung.
 
     Why it works: for fixed geometry the best intensities are a small linear solve, so a light's basin is
     found without any nonlinear search if a grid direction falls inside it (the grid spacing, ~20 degrees
@@ -233,8 +244,8 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     have (cast shadows without the shadows effect) can make the truth score worse than a wrong rig.
 
     Returns:
-        rigs stacked ``(beam,)`` (closed-form intensities, the template's fixed attributes), material index
-        ``(beam,)`` and the closed-form cost ``(beam,)`` (``inf`` where fewer distinct rigs exist).
+        rigs stacked ``(beam,)`` (closed-form intensities, the template's fixed attributes), their materials
+        stacked ``(beam,)`` and the closed-form cost ``(beam,)`` (``inf`` where fewer distinct rigs exist).
     """
     dtype = problem.observed.dtype
     kinds = template.kinds
@@ -357,7 +368,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
         state = step(0, state)
     elif num_lights:
         state = jax.lax.fori_loop(0, num_lights, step, state)
-    return _beam_rigs(problem, template, materials, state, kinds, distinct_kinds, fit_ambient)
+    return _beam_rigs(problem, template, materials, state, kinds, distinct_kinds, fit_ambient, scan_shininess)
 
 
 def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, candidate_image,
@@ -481,9 +492,10 @@ def _distance(light, center: jnp.ndarray) -> jnp.ndarray:
 
 
 def _beam_rigs(problem: Problem, template: LightRig, materials: Material, state: _Beam, kinds, distinct_kinds,
-               fit_ambient: bool):
+               fit_ambient: bool, scan_shininess: int):
     """The beam's rigs in the template's light order (the ``r``-th light of a kind is the ``r``-th one of
-    that kind the search chose), with closed-form intensities and costs from the residuals themselves."""
+    that kind the search chose), their materials (the best ``scan_shininess`` at `_best_shininess`), with
+    closed-form intensities and costs from the residuals themselves."""
     ladder = jnp.asarray(DISTANCE_LADDER, problem.observed.dtype)
     lights = []
     for index, light in enumerate(template.lights):
@@ -498,9 +510,30 @@ def _beam_rigs(problem: Problem, template: LightRig, materials: Material, state:
     ambient, environment = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (beam,) + x.shape),
                                                   (template.ambient, template.environment))
     starts = _take(materials, state.material)
+    geometry = LightRig(lights, ambient, environment)
     rigs, cost = jax.vmap(lambda rig, material: solve_intensities(problem, rig, material, fit_ambient))(
-        LightRig(lights, ambient, environment), starts)
-    return rigs, state.material, jnp.where(jnp.isfinite(state.cost), cost, jnp.inf)
+        geometry, starts)
+    cost = jnp.where(jnp.isfinite(state.cost), cost, jnp.inf)
+    if scan_shininess:
+        top = jnp.argsort(cost)[:min(scan_shininess, beam)]
+        scanned = jax.vmap(lambda rig, material: _best_shininess(problem, rig, material, fit_ambient))(
+            _take(geometry, top), _take(starts, top))
+        rigs, cost, starts = jax.tree_util.tree_map(
+            lambda all_, best: all_.at[top].set(jnp.where(
+                jnp.isfinite(cost[top]).reshape((-1,) + (1,) * (best.ndim - 1)), best, all_[top])),
+            (rigs, cost, starts), scanned)
+    return rigs, starts, cost
+
+
+def _best_shininess(problem: Problem, rig: LightRig, material: Material, fit_ambient: bool):
+    """``rig``'s closed-form intensities and cost at the best of ``material``'s shininess and
+    `SHININESS_SCAN`, and that material (its own on ties)."""
+    own = material.shininess
+    shininess = jnp.concatenate([own[None], jnp.asarray(SHININESS_SCAN, own.dtype)])
+    rigs, costs = jax.vmap(lambda n: solve_intensities(
+        problem, rig, eqx.tree_at(lambda m: m.shininess, material, n), fit_ambient))(shininess)
+    best = jnp.argmin(costs)
+    return _take(rigs, best), costs[best], eqx.tree_at(lambda m: m.shininess, material, shininess[best])
 
 
 def basis_images(problem: Problem, rig: LightRig, material: Material) -> jnp.ndarray:

@@ -65,7 +65,8 @@ class FitOptions:
             swapped: `lightfit.init.exchange_moves`); the result's ``starts`` counts those solves too.
         n_candidates: candidate light directions of the search's grid (a Fibonacci set over the camera side;
             point and area lights at every rung of a distance ladder, all crossed with a few shininess
-            values); 64 puts a grid direction within ~12 degrees of any light.
+            values; the starts solved first then begin at the shininess of a finer scan their closed-form
+            cost prefers); 64 puts a grid direction within ~12 degrees of any light.
         search_misfit: the misfit ratio (reduced chi-square with a noise model; without one, the residual
             variance over the noise variance estimated from neighbouring pixels) above which further starts
             are solved; ``None`` (default) is the acceptance limit `reduced_chi2_limit` (``accept_chi2``):

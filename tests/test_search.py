@@ -17,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,7 +26,16 @@ import pytest
 import lightfit as lf
 from lightfit.capture import read_capture
 from lightfit.compiler import jit
-from lightfit.init import DISTANCE_LADDER, exchange_moves, nonnegative_solve, solve_intensities
+from lightfit.engine import select_starts
+from lightfit.fitting import engine_input, prepare
+from lightfit.init import (
+    DISTANCE_LADDER,
+    SHININESS_LADDER,
+    SHININESS_SCAN,
+    exchange_moves,
+    nonnegative_solve,
+    solve_intensities,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 recovery = pytest.importorskip("benchmarks.recovery", reason="benchmarks/ is part of the repository")
@@ -94,7 +104,6 @@ def dealt_wrong(icosphere):
     rig, and the rig with the parts dealt wrong: the point light 100 radii out toward the directional
     light, the directional light toward the point light."""
     from data_synth.noise import apply_noise, decode
-    from lightfit.fitting import prepare
 
     mesh = icosphere(subdivisions=4)
     material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
@@ -231,3 +240,33 @@ def test_cli_parses_rig_auto():
     from lightfit.cli.common import parse_rig
 
     assert parse_rig("auto") == "auto" and parse_rig("directional:2") == ("directional", "directional")
+
+
+def test_the_first_start_begins_at_the_shininess_its_cost_prefers(icosphere):
+    """Shininess free, the guess says n = 20 and the truth is a broad lobe (n = 1.4), below the ladder's
+    lowest rung (8): the best start begins at a `SHININESS_SCAN` value next to the truth, at a closed-form
+    cost below its own geometry's at the ladder's rungs. (Scene 94 of the recovery draw, two lights: started
+    at a rung, the fit stopped 70 above the true rig's chi-square and called it a success.)"""
+    mesh = icosphere(subdivisions=3)
+    truth_material = lf.Material(ka=1.0, kd=(0.6, 0.55, 0.5), ks=0.4, shininess=1.4)
+    guess = eqx.tree_at(lambda m: m.shininess, truth_material, jnp.asarray(20.0, jnp.float32))
+    direction = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    truth = lf.LightRig([lf.DirectionalLight(direction, (0.7, 0.65, 0.6))],
+                        lf.AmbientLight((0.04, 0.04, 0.05)))
+    camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=SIZE, height=SIZE, fov_y_degrees=45)
+    noise = lf.NoiseModel(gain=0.0, read_sigma=0.005, bit_depth=32, srgb=False)
+    clean = np.asarray(lf.render(lf.Scene(mesh, truth_material, rig=truth), camera))
+    photo = np.clip(clean + np.random.default_rng(0).normal(0.0, 0.005, clean.shape), 0.0, 1.0)
+    effects, free, _ = prepare(mesh, guess, kinds=truth.kinds)
+    problem, _ = lf.build_problem(mesh, guess, [lf.Observation(camera, photo.astype(np.float32))], effects,
+                                  lf.Sensor(), noise)
+    options = lf.FitOptions()
+    rigs, materials, costs = jit(select_starts, static_argnames=("free", "options"))(
+        engine_input(problem, free, noise=noise), free, options)
+    start_n, start_cost = float(materials.shininess[0]), float(costs[0])
+    below, above = max(n for n in SHININESS_SCAN if n <= 1.4), min(n for n in SHININESS_SCAN if n >= 1.4)
+    assert below * (1 - 1e-6) <= start_n <= above * (1 + 1e-6), start_n  # (float32)
+    rig = jax.tree_util.tree_map(lambda x: x[0], rigs)
+    for rung in (20.0, *SHININESS_LADDER):
+        at_rung = eqx.tree_at(lambda m: m.shininess, guess, jnp.asarray(rung, jnp.float32))
+        assert start_cost < float(solve_intensities(problem, rig, at_rung, True)[1]), rung
