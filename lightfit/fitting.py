@@ -245,16 +245,25 @@ def _stack(members: list[EngineInput]) -> EngineInput:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members)
 
 
+@functools.partial(jax.jit, static_argnames=("count",))  # data movement only, as `_stack`
+def _unstack(tree, count: int) -> list:
+    """The first ``count`` members of a stacked tree, each its own tree of device arrays, in one dispatch
+    (putting host copies back on the device cost ~0.7 ms a member on a 2-core CPU, most of the words)."""
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i], tree) for i in range(count)]
+
+
 def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOptions, devices) -> dict:
-    """One compiled call for a group: host NumPy leaves of the real members' `EngineOutput` (and centers)."""
+    """One compiled call for a group: host NumPy leaves of the real members' `EngineOutput`, their centers,
+    and each member's solution ``(rig, material)`` as device arrays (for its `FitResult`)."""
     size = _batch_size(len(members), len(devices))
     if size == 1:  # a batch of one: the member as it is (stacking it would dispatch once per leaf)
-        out = jax.device_get(fit_one(members[0], free, options.for_engine()))
+        device_out = fit_one(members[0], free, options.for_engine())  # (with a batch axis of 1)
     else:
         padded = members + [members[0]] * (size - len(members))
-        out = jax.device_get(fit_on_devices(_stack(padded), free, options.for_engine(), devices))
-    out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], out)
-    return dict(out=out, centers=[np.asarray(m.problem.center) for m in members])
+        device_out = fit_on_devices(_stack(padded), free, options.for_engine(), devices)
+    solutions = _unstack((device_out.rig, device_out.material), size)[:len(members)]
+    out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(members)], jax.device_get(device_out))
+    return dict(out=out, centers=[np.asarray(m.problem.center) for m in members], solutions=solutions)
 
 
 def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameters], *,
@@ -319,7 +328,8 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
         for run_indices, run in runs:
             for position, index in enumerate(run_indices):
                 leaves = jax.tree_util.tree_map(lambda x, at=position: x[at], run["out"])
-                numbers[index] = (dict(vars(leaves), center=run["centers"][position]), share)
+                numbers[index] = (dict(vars(leaves), center=run["centers"][position],
+                                       solution=run["solutions"][position]), share)
     solve_s = time.perf_counter() - solve_start
 
     assess_start = time.perf_counter()

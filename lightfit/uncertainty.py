@@ -264,7 +264,8 @@ def _finite_tree(tree):
 def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_known: bool, precision: str,
                        time_s: float, held: tuple[str, ...] = ()) -> FitResult:
     """A `FitResult` from one member's engine numbers (host NumPy leaves: `EngineOutput` fields plus
-    ``center``): standard errors, correlations, status and flags in words."""
+    ``center``, and optionally ``solution``: its ``(rig, material)`` as device arrays, used as the result's
+    when finite): standard errors, correlations, status and flags in words."""
     names = free.names()
     rig, material = numbers["rig"], numbers["material"]
     covariance = np.asarray(numbers["covariance"], np.float64)
@@ -284,7 +285,9 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
     history = None
     if options.record_history:
         history = np.asarray(numbers["history"], np.float64)[:int(numbers["history_length"])]
-    if bool(numbers["finite"]) and np.all(np.isfinite(values)) and np.all(np.isfinite(covariance)):
+    all_finite = bool(numbers["finite"]) and np.all(np.isfinite(values)) \
+        and np.all(np.isfinite(covariance))
+    if all_finite:
         flags = _flags(numbers, free, rig, names, values, std, constrained, correlation, reduced, noise_known,
                        float(options.reduced_chi2_limit(nfree)))
     else:
@@ -296,7 +299,10 @@ def result_from_output(numbers: dict, free: FreeParameters, *, options, noise_kn
         chi2 = reduced = 0.0
         rig, material = _finite_tree((rig, material))
         flags = ("the residuals or their Jacobian are not finite at the solution: nothing is constrained",)
-    rig, material = jax.device_put((rig, material))  # one call for every leaf (not one transfer per leaf)
+    if numbers.get("solution") is not None and all_finite:
+        rig, material = numbers["solution"]  # the engine's own device arrays (`lightfit.fitting._unstack`)
+    else:
+        rig, material = jax.device_put((rig, material))  # one call for every leaf (not one transfer per leaf)
     return FitResult(
         rig=rig, material=material, names=names, values=values, std=std, constrained=constrained,
         covariance=covariance, correlation=correlation, direction_std_deg=_direction_std(names, std, free),

@@ -15,6 +15,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from batch_scene import MATERIAL, assert_member_matches_single, build_problems
@@ -47,6 +48,13 @@ def test_batch_equals_single_fits(problems, single_fits):
     assert 0.0 <= stats.padding_fraction < 0.5
     for result, single, truth in zip(results, single_fits, truths, strict=True):
         assert_member_matches_single(result, single, truth)
+    # Each result's rig and material are device arrays (the engine's own, one member each) holding the
+    # reported values: its intensities are the reported ones.
+    for result in results:
+        leaves = jax.tree_util.tree_leaves((result.rig, result.material))
+        assert leaves and all(isinstance(leaf, jax.Array) for leaf in leaves)
+        reported = [result.values[result.names.index(f"lights[0].intensity.{c}")] for c in "rgb"]
+        np.testing.assert_allclose(np.asarray(result.rig.lights[0].intensity), reported, rtol=1e-5)
 
 
 def test_padding_pixels_carry_no_weight(problems):
