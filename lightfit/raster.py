@@ -242,21 +242,20 @@ def _pixel_coefficients(planes, K_inv: np.ndarray) -> list:
 _OUTSIDE_MARGIN = 1e-5
 
 
-def _may_cover_a_center(planes, col0, col1, row0, row1, K: np.ndarray) -> np.ndarray:
+def _may_cover_a_center(planes, col0, col1, row0, row1, K_inv: np.ndarray, coefficients) -> np.ndarray:
     """False for faces whose box spans at most 2 x 2 pixel centers and which surely cover none of them.
 
-    ``planes``: the nine table columns (edge-plane normals ``n_j``) of the faces. At a pixel with ray
+    ``planes``: the edge-plane normals ``n_j`` of the faces (nine coordinate arrays), ``coefficients`` their
+    `_pixel_coefficients` with ``K_inv`` (the camera's inverse intrinsics). At a pixel with ray
     ``d``, the z-buffer's test needs the three ``w_j = d . n_j`` of one sign; a face is surely outside when
     one ``w_j`` is below ``-m_j`` and another above ``m_j``, with ``m_j = _OUTSIDE_MARGIN * sum_k a_k
     |n_jk|`` and ``a`` the magnitude of the ray's terms (``|u K^-1[:, 0]| + |v K^-1[:, 1]| + |K^-1[:, 2]|``):
     far above the float32 round-off of the z-buffer's rays, table and dot products, so its test rejects
     every such pixel too and dropping the face changes nothing. Larger boxes are kept.
     """
-    K_inv = np.linalg.inv(K)
     # w_j at pixel (c, r) is c A_j + r B_j + C_j; a_k grows with c, r >= 0, so the margin at the box's far
     # corner bounds the margins at all its centers.
     a = [col1 * abs(K_inv[k, 0]) + row1 * abs(K_inv[k, 1]) + abs(K_inv[k, 2]) for k in range(3)]
-    coefficients = _pixel_coefficients(planes, K_inv)
     edges = []
     for j in range(3):
         n = planes[3 * j:3 * j + 3]
@@ -297,14 +296,16 @@ def _setup_faces(xyz, corners, K: np.ndarray, near: float, cull_backfaces: bool,
     if cull_backfaces:
         keep &= det < 0  # front-facing iff the outward normal points at the camera (see module docstring)
     planes = (*n12, *_cross(p2, p0), *_cross(p0, p1))
+    K_inv = np.linalg.inv(K)
+    coefficients = _pixel_coefficients(planes, K_inv)
     # Faces smaller than a pixel mostly cover no pixel center: drop those that surely cover none of the (at
     # most 2 x 2) centers in their box, so that the z-buffer does not test them.
-    keep &= _may_cover_a_center(planes, col0, col1, row0, row1, K)
+    keep &= _may_cover_a_center(planes, col0, col1, row0, row1, K_inv, coefficients)
     # The table: each plane as its coefficients in pixel coordinates, times the sign of det, and |det|. In
     # front of the camera sum(w) has the sign of det, so the z-buffer's test is three w >= 0 (module
     # docstring); a shared edge's coefficients stay exact negatives of each other (watertight).
     sign = np.sign(det[keep])
-    columns = [sign * c[keep] for c in _pixel_coefficients(planes, np.linalg.inv(K))] + [np.abs(det[keep])]
+    columns = [sign * c[keep] for c in coefficients] + [np.abs(det[keep])]
     rows = np.empty((int(keep.sum()), 10))
     for k, column in enumerate(columns):
         rows[:, k] = column
