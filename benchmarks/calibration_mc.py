@@ -198,6 +198,8 @@ def run_config(config: Config, replicates: int, seed: int) -> tuple[list[dict], 
         "config": config.name, "description": config.description, "replicates": replicates,
         "pixels": int(base.num_used), "bucket": int(base.num_pixels), "converged": int(converged.sum()),
         "flagged": int(sum(bool(result.flags) for result in results)),
+        "failures": "; ".join(f"#{i}: {result.status}, reduced chi2 {result.reduced_chi2:.3g}"
+                              for i, result in enumerate(results) if not result.success) or "none",
         "build_s": built - started, "fit_s": fitted - built, "batch_solve_s": batch_stats.solve_s,
         "batch_assess_s": batch_stats.assess_s, "padding_fraction": batch_stats.padding_fraction,
     }
@@ -235,9 +237,10 @@ def main(argv=None) -> None:
     sections = [("Setup", setup.strip()), ("Targets", "Targets:" + targets.split("Outputs in")[0].rstrip())]
     sections.append(("Runs", markdown_table(summaries, [
         ("config", "config"), ("description", "what"), ("replicates", "replicates"), ("pixels", "pixels"),
-        ("converged", "converged"), ("flagged", "with flags"), ("build_s", "synthesize + build s"),
-        ("fit_s", "fit s"), ("batch_solve_s", "engine s (starts, solves, covariance)"),
-        ("batch_assess_s", "host words s"), ("padding_fraction", "padding")])))
+        ("converged", "converged"), ("flagged", "with flags"), ("failures", "not a success (status)"),
+        ("build_s", "synthesize + build s"), ("fit_s", "fit s"),
+        ("batch_solve_s", "engine s (starts, solves, covariance)"), ("batch_assess_s", "host words s"),
+        ("padding_fraction", "padding")])))
     for summary in summaries:
         rows = [row for row in all_rows if row["config"] == summary["config"]]
         worst_var = max(row["var_ratio"] for row in rows)

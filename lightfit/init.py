@@ -62,11 +62,24 @@ _SCORE_CHUNK = 8
 
 
 def masked_quantile(values: jnp.ndarray, use: jnp.ndarray, q: float) -> jnp.ndarray:
-    """The ``q`` quantile (lower, no interpolation) of ``values[use]``; ``+inf`` when nothing is used."""
-    ordered = jnp.sort(jnp.where(use, values, jnp.inf))
+    """The ``q`` quantile (lower, no interpolation) of ``values[use]`` ``(P,)``; ``+inf`` when nothing is
+    used.
+
+    Only the ``k`` values on the near side of the quantile are ordered (`jax.lax.top_k`, ``k`` static: at
+    most ``min(q, 1 - q) * P + 2``): a full sort of ~2000 values was ~7x slower on the CPU, and the search
+    takes five quantiles per fit."""
+    size = values.shape[0]
     count = jnp.sum(use)
-    position = jnp.clip(jnp.floor(q * (count - 1)).astype(jnp.int32), 0, values.shape[0] - 1)
-    return jnp.where(count > 0, ordered[position], jnp.inf)
+    position = jnp.floor(q * (count - 1)).astype(jnp.int32)  # ascending rank among the used values
+    if q <= 0.5:  # the smallest ``k``, ascending
+        k = min(size, int(np.floor(q * (size - 1))) + 1)
+        ordered = -jax.lax.top_k(jnp.where(use, -values, -jnp.inf), k)[0]
+        value = ordered[jnp.clip(position, 0, k - 1)]
+    else:  # the largest ``k``, descending: rank ``position`` is ``count - 1 - position`` from the top
+        k = min(size, int(np.ceil((1.0 - q) * (size - 1))) + 1)
+        ordered = jax.lax.top_k(jnp.where(use, values, -jnp.inf), k)[0]
+        value = ordered[jnp.clip(count - 1 - position, 0, k - 1)]
+    return jnp.where(count > 0, value, jnp.inf)
 
 
 def closed_form_directions(problem: Problem) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -330,19 +343,25 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
                   images=images0, cost=empty_cost)
 
     def step(s, state):
-        fixed_gram = jnp.einsum("bpci,bpcj->bcij", state.images, state.images)  # (B, 3, K+1, K+1)
-        fixed_rhs = jnp.einsum("bpci,pc->bci", state.images, y)  # (B, 3, K+1)
+        # Every product over pixels is a batched matrix product with the pixel axis minor in both operands:
+        # XLA's CPU reductions over the strided pixel axis of (P, 3) images were most of the search's time.
+        fixed = state.images.shape[-1]
+        rows = jnp.concatenate([jnp.moveaxis(state.images, 1, -1),  # (B, 3, K+1, P), then the target
+                                jnp.broadcast_to(y.T[None, :, None, :], state.images.shape[:1] + y.T.shape[:1]
+                                                 + (1,) + y.T.shape[1:])], axis=2)
+        products = jnp.einsum("bcip,bcjp->bcij", rows, rows)  # (B, 3, K+2, K+2)
+        fixed_gram, fixed_rhs = products[..., :fixed, :fixed], products[..., :fixed, fixed]
         costs = []
         for k in range(len(proxies)):
             count = int(offsets[k + 1] - offsets[k])
 
             def chunk_costs(chunk, k=k):
                 # (chunk, M, P, 3) images of these candidates under every material
-                imgs = jax.vmap(lambda m: kind_images(k, chunk, m), out_axes=1)(materials)
-                imgs = imgs[:, state.material]  # (chunk, B, P, 3): each beam element's material
-                cross = jnp.einsum("nbpc,bpci->nbci", imgs, state.images)  # (chunk, B, 3, K+1)
-                own = jnp.sum(imgs * imgs, axis=2)  # (chunk, B, 3)
-                rhs_c = jnp.einsum("nbpc,pc->nbc", imgs, y)
+                imgs = jax.vmap(lambda m: kind_images(k, chunk, m))(materials)  # (M, chunk, P, 3)
+                imgs = jnp.transpose(imgs, (0, 3, 1, 2))[state.material]  # (B, 3, chunk, P): own material
+                with_fixed = jnp.einsum("bcnp,bcip->nbci", imgs, rows)  # (chunk, B, 3, K+2)
+                cross, rhs_c = with_fixed[..., :fixed], with_fixed[..., fixed]
+                own = jnp.moveaxis(jnp.sum(imgs * imgs, axis=-1), -1, 0)  # (chunk, B, 3)
                 top = jnp.concatenate([jnp.broadcast_to(fixed_gram, cross.shape[:1] + fixed_gram.shape),
                                        cross[..., :, None]], axis=-1)
                 bottom = jnp.concatenate([cross, own[..., None]], axis=-1)[..., None, :]
@@ -567,10 +586,11 @@ def solve_intensities(problem: Problem, rig: LightRig, material: Material, fit_a
         basis = jnp.concatenate([basis, problem.exposure * environment_basis(
             problem.gbuffer, material, problem.effects, rig.environment.order)], axis=-1)
     w = problem.weights
-    A = basis * w[..., None]
-    b = target * w
-    gram = jnp.einsum("pck,pcl->ckl", A, A)
-    rhs = jnp.einsum("pck,pc->ck", A, b)
+    # (3, K+1 [+E] + 1, P): the weighted columns and the target, the pixel axis minor, so that the products
+    # over pixels are one batched matrix product (see `search_starts`).
+    rows = jnp.moveaxis(jnp.concatenate([basis, target[..., None]], axis=-1) * w[..., None], 0, -1)
+    products = jnp.einsum("ckp,clp->ckl", rows, rows)
+    gram, rhs = products[:, :-1, :-1], products[:, :-1, -1]
     signed = np.arange(basis.shape[-1]) >= clamped
     solution = nonnegative_solve(gram, rhs, signed=signed)  # (3, K[+1][+E]): environment columns signed
     model = jnp.einsum("pck,ck->pc", basis, solution) + fixed_ambient

@@ -33,6 +33,7 @@ from lightfit.init import (
     SHININESS_LADDER,
     SHININESS_SCAN,
     exchange_moves,
+    masked_quantile,
     nonnegative_solve,
     solve_intensities,
 )
@@ -69,6 +70,24 @@ def test_nonnegative_solve_matches_scipy_nnls():
             worst = max(worst, (cost - best) / best)
             count += 1
     assert count == 200 and worst < 0.01, f"worst relative excess cost over NNLS {worst:.3g}"
+
+
+@pytest.mark.parametrize("size", [1, 2, 7, 300])
+def test_masked_quantile_is_the_lower_quantile_of_the_used_values(size):
+    """Against NumPy's sorted order, ``sorted(values[use])[floor(q (n - 1))]``, for quantiles on both sides
+    of the median (`masked_quantile` orders only the near side), with ties, nothing used (+inf), one value
+    used and every value used; the exact element, not an approximation."""
+    rng = np.random.default_rng(size)
+    quantile = jit(masked_quantile, static_argnames="q")
+    for q in (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0):
+        for fraction in (0.0, 0.02, 0.5, 1.0):
+            values = rng.normal(size=size).astype(np.float32)
+            values[rng.random(size) < 0.2] = 1.5  # ties
+            use = rng.random(size) < fraction
+            got = float(quantile(jnp.asarray(values), jnp.asarray(use), q=q))
+            used = np.sort(values[use])
+            expected = np.inf if used.size == 0 else float(used[int(np.floor(q * (used.size - 1)))])
+            assert got == expected, (q, fraction, got, expected)
 
 
 def _case(placements, *, scene="sphere", specular=False, shininess=1.0, bits=16, views=1, seed=1):
