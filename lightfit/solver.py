@@ -25,8 +25,11 @@ It stops, successfully, when the next step is below ``atol + rtol * |y|`` in the
 parameters: the point is then within that many standard errors of the optimum (the test is on quantities of
 size ``p``, whose rounding in float32 is far below the tolerance -- a test on the change of the residuals, as
 optimistix's Cauchy criterion makes, sits at float32's resolution of the cost and let the step count wander
-between 5 and 18 for draws of one easy capture). A point of non-finite residuals or Jacobian is never
-accepted; a non-finite start stops at once with ``RESULTS.nonfinite``.
+between 5 and 18 for draws of one easy capture), or when the Newton decrement ``g^T H^-1 g`` at the current
+point, the chi-square a Gauss-Newton step could still gain, is below `DECREMENT_TOLERANCE` ``sqrt(eps)`` of
+the residual variance: the scaled step measures each parameter with the others held, which along a
+correlated valley is far below its real standard error, while the decrement measures the step in the
+Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted; a non-finite start stops at once with ``RESULTS.nonfinite``.
 
 ``init`` evaluates nothing: the first ``step`` evaluates the start (the step is zero, and it is taken if the
 residuals there are finite), so a compiled solve holds one copy of the residual-and-Jacobian code, inside
@@ -64,6 +67,15 @@ SMALL_STEP = 0.1
 ROUNDING_BOUND = 1e4
 # optimistix counts this many steps before the first proposed one: the evaluation of the start.
 EVALUATION_STEPS = 1
+# A solve also stops when the Gauss-Newton step from the current point, measured in the Hessian's own metric
+# (the Newton decrement ``g^T H^-1 g``: the chi-square the step would still gain), is below this many
+# ``sqrt(eps)`` of the residual variance per datum: in float32 4e-3 (the optimum within ~0.06 standard
+# errors in every direction, correlated ones included), in float64 2e-7 (4e-4 standard errors). The step
+# test alone measures steps in Jacobi-scaled units, each parameter's error with the others held, which along
+# a correlated valley (a point light's distance against its intensity) is far below its real error: a
+# directional + point fit at 64² in float32 sat 10-15 steps at a cost that no longer changed (decrement
+# ~1e-3 of the variance: the floor of its rounding there) before the step test ended it.
+DECREMENT_TOLERANCE = 12.0
 
 
 class _State(eqx.Module):
@@ -180,11 +192,16 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         step = damped_step(hessian, gradient, damping)
         # A start whose residuals or Jacobian are not finite stops at once.
         failed = first & ~finite
+        decrement = -jnp.dot(gradient, damped_step(hessian, gradient, MIN_DAMPING))
+        variance = jnp.sum(residual ** 2) / residual.shape[0]
+        near_optimum = finite & jnp.isfinite(decrement) \
+            & (decrement <= DECREMENT_TOLERANCE * jnp.sqrt(jnp.finfo(r.dtype).eps) * variance)
         costs = state.costs.at[state.recorded].set(0.5 * jnp.sum(residual ** 2), mode="drop") \
             if self.history_length else state.costs
         state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,
                        damping=damping, growth=jnp.minimum(growth, 1e10), step=step,
-                       evaluated=jnp.asarray(True), terminate=failed | self._small(step, y, scale),
+                       evaluated=jnp.asarray(True),
+                       terminate=failed | near_optimum | self._small(step, y, scale),
                        result=optx.RESULTS.where(failed, optx.RESULTS.nonfinite, state.result),
                        costs=costs, recorded=jnp.minimum(state.recorded + 1, self.history_length))
         return y, state, None
