@@ -57,7 +57,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from lightfit import init as initial
 from lightfit.compiler import jit
-from lightfit.numerics import safe_divide
+from lightfit.numerics import safe_divide, tall_qr_r
 from lightfit.options import FitOptions, Thresholds
 from lightfit.params import SOLUTION_INTENSITY_FLOOR, FreeParameters, Parameterization, natural_units
 from lightfit.problem import (
@@ -396,7 +396,7 @@ def covariance_from_jacobian(jacobian: jnp.ndarray, scale) -> tuple:
     norms = jnp.sqrt(jnp.sum(jacobian ** 2, axis=0))
     seen = norms > 1e-30
     column = jnp.where(seen, norms, 1.0)
-    triangle = jnp.linalg.qr(jacobian / column, mode="r")
+    triangle = tall_qr_r(jacobian / column)
     _, s, vt = jnp.linalg.svd(triangle)
     rcond = RCOND.get(np.dtype(dtype), 1e-9)
     keep = s > rcond * jnp.where(s[0] > 0, s[0], 1.0)

@@ -127,6 +127,57 @@ def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "
     return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n]
 
 
+# Rows per block of `tall_qr_r`'s sums: each sum over rows is a sum over blocks of sums within a block, so its
+# rounding grows with ~sqrt(block) + sqrt(N / block) rather than with the backend's order over all N rows.
+_QR_BLOCK = 256
+
+
+def tall_qr_r(matrix: Float[ArrayLike, "N p"]) -> Float[Array, "p p"]:
+    """The upper-triangular ``R`` ``(p, p)`` of ``matrix = Q R`` for a tall ``matrix (N, p)`` (the rows' signs
+    are arbitrary: ``R^T R = matrix^T matrix``, the same singular values and right singular vectors).
+
+    On the CPU, LAPACK's ``geqrf``. Elsewhere ``p`` Householder reflections as whole-array passes (a norm, a
+    matrix-vector product and a rank-one update per column), the numerics of LAPACK's unblocked ``geqr2``
+    with blocked sums (`_QR_BLOCK`): on an NVIDIA H100 cuSOLVER's ``geqrf`` took 71 ms for the 5.3M x 9
+    Jacobian of a 2048² fit, most of the engine, where these passes are memory bound. (On the CPU the passes
+    were 2-4x slower than LAPACK and their float32 rounding up to 1e-5 of the largest singular value at
+    200k rows, LAPACK's 1e-7.)"""
+    matrix = jnp.asarray(matrix)
+    n, p = matrix.shape
+    if n < p:  # zero rows leave R^T R unchanged and make R square
+        matrix = jnp.concatenate([matrix, jnp.zeros((p - n, p), matrix.dtype)])
+    return jax.lax.platform_dependent(matrix, default=householder_r,
+                                      cpu=lambda a: jnp.linalg.qr(a, mode="r"))
+
+
+def householder_r(matrix: Float[ArrayLike, "N p"]) -> Float[Array, "p p"]:
+    """`tall_qr_r` by Householder reflections on any backend (see there). A matrix with fewer rows than
+    columns, or rows not a multiple of `_QR_BLOCK`, is padded with zero rows (which leave ``R^T R``
+    unchanged)."""
+    matrix = jnp.asarray(matrix)
+    n, p = matrix.shape
+    padded = max(p, -(-n // _QR_BLOCK) * _QR_BLOCK if n > _QR_BLOCK else n)
+    if padded > n:
+        matrix = jnp.concatenate([matrix, jnp.zeros((padded - n, p), matrix.dtype)])
+    block = _QR_BLOCK if padded % _QR_BLOCK == 0 else padded
+    rows = jnp.arange(padded)
+
+    def row_sum(x):  # sum over the leading (row) axis, block by block
+        return jnp.sum(jnp.sum(x.reshape((padded // block, block) + x.shape[1:]), axis=1), axis=0)
+
+    def reflect(k, a):
+        column = jax.lax.dynamic_index_in_dim(a, k, axis=1, keepdims=False)
+        x = jnp.where(rows >= k, column, 0.0)
+        norm = jnp.sqrt(row_sum(x * x))
+        head = jax.lax.dynamic_index_in_dim(column, k, keepdims=False)
+        v = jnp.where(rows == k, head - jnp.where(head >= 0, -norm, norm), x)  # x - alpha e_k, no cancellation
+        vv = row_sum(v * v)
+        scale = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        return a - (scale * v)[:, None] * row_sum(v[:, None] * a)[None, :]
+
+    return jnp.triu(jax.lax.fori_loop(0, p, reflect, matrix)[:p])
+
+
 _INV_SQRT_2PI = 0.3989422804014327
 _INV_SQRT_2 = 0.7071067811865476
 

@@ -207,3 +207,26 @@ def test_small_spd_solve_stays_finite_on_a_singular_matrix():
     """A zero matrix (a light that reaches no pixel, before the caller's ridge) gives finite numbers."""
     x = numerics.small_spd_solve(jnp.zeros((2, 3, 3)), jnp.ones((2, 3)))
     assert np.all(np.isfinite(np.asarray(x)))
+
+
+@pytest.mark.parametrize("rows, cols", [(5, 9), (9, 9), (300, 4), (5376, 9), (20000, 17)])
+def test_householder_r_matches_lapack(x64, rows, cols):
+    """`numerics.householder_r` (the non-CPU path of `tall_qr_r`) on tall matrices with columns of scales
+    1 to 1e-3, a nearly dependent pair and a zero column: ``R`` upper triangular with ``R^T R = A^T A`` and
+    the singular values of ``A`` (LAPACK in float64 as the reference), to float64 rounding, and in float32
+    within 1e-6 of the largest (the rank decision's ``rcond`` is 1e-5); shapes that are not a multiple of the
+    block and wider than tall are padded."""
+    rng = np.random.default_rng(rows)
+    a = rng.normal(size=(rows, cols)) * np.logspace(0, -3, cols)
+    a[:, cols // 2] = 2.0 * a[:, 0] + 1e-7 * rng.normal(size=rows)
+    a[:, -1] = 0.0
+    expected = np.linalg.svd(a, compute_uv=False)
+    for dtype, tolerance in ((np.float64, 1e-13), (np.float32, 1e-6)):
+        r = np.asarray(jit(numerics.householder_r)(jnp.asarray(a, dtype)), np.float64)
+        assert r.shape == (cols, cols) and np.array_equal(r, np.triu(r))
+        got = np.linalg.svd(r, compute_uv=False)[:expected.size]
+        assert np.max(np.abs(got - expected)) <= tolerance * expected[0], dtype
+        np.testing.assert_allclose(r.T @ r, a.T @ a, atol=10 * tolerance * expected[0] ** 2)
+    # the CPU path (LAPACK) is the same triangle up to the rows' signs
+    lapack = np.asarray(jit(numerics.tall_qr_r)(jnp.asarray(a)))
+    np.testing.assert_allclose(lapack.T @ lapack, a.T @ a, atol=1e-12 * expected[0] ** 2)
