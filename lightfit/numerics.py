@@ -170,7 +170,8 @@ def householder_r(matrix: Float[ArrayLike, "N p"]) -> Float[Array, "p p"]:
         x = jnp.where(rows >= k, column, 0.0)
         norm = jnp.sqrt(row_sum(x * x))
         head = jax.lax.dynamic_index_in_dim(column, k, keepdims=False)
-        v = jnp.where(rows == k, head - jnp.where(head >= 0, -norm, norm), x)  # x - alpha e_k, no cancellation
+        # x - alpha e_k with alpha of the sign opposite to the head: no cancellation
+        v = jnp.where(rows == k, head - jnp.where(head >= 0, -norm, norm), x)
         vv = row_sum(v * v)
         scale = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
         return a - (scale * v)[:, None] * row_sum(v[:, None] * a)[None, :]

@@ -29,7 +29,8 @@ between 5 and 18 for draws of one easy capture), or when the Newton decrement ``
 point, the chi-square a Gauss-Newton step could still gain, is below `DECREMENT_TOLERANCE` ``sqrt(eps)`` of
 the residual variance: the scaled step measures each parameter with the others held, which along a
 correlated valley is far below its real standard error, while the decrement measures the step in the
-Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted; a non-finite start stops at once with ``RESULTS.nonfinite``.
+Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted; a non-finite start
+stops at once with ``RESULTS.nonfinite``.
 
 ``init`` evaluates nothing: the first ``step`` evaluates the start (the step is zero, and it is taken if the
 residuals there are finite), so a compiled solve holds one copy of the residual-and-Jacobian code, inside
