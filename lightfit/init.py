@@ -345,10 +345,9 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
     def step(s, state):
         # Every product over pixels is a batched matrix product with the pixel axis minor in both operands:
         # XLA's CPU reductions over the strided pixel axis of (P, 3) images were most of the search's time.
-        fixed = state.images.shape[-1]
-        rows = jnp.concatenate([jnp.moveaxis(state.images, 1, -1),  # (B, 3, K+1, P), then the target
-                                jnp.broadcast_to(y.T[None, :, None, :], state.images.shape[:1] + y.T.shape[:1]
-                                                 + (1,) + y.T.shape[1:])], axis=2)
+        parents, fixed = state.images.shape[0], state.images.shape[-1]
+        target_rows = jnp.broadcast_to(y.T[None, :, None, :], (parents, 3, 1, y.shape[0]))
+        rows = jnp.concatenate([jnp.moveaxis(state.images, 1, -1), target_rows], axis=2)  # (B, 3, K+2, P)
         products = jnp.einsum("bcip,bcjp->bcij", rows, rows)  # (B, 3, K+2, K+2)
         fixed_gram, fixed_rhs = products[..., :fixed, :fixed], products[..., :fixed, fixed]
         costs = []
@@ -356,7 +355,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
             count = int(offsets[k + 1] - offsets[k])
 
             def chunk_costs(chunk, k=k):
-                # (chunk, M, P, 3) images of these candidates under every material
+                # these candidates' images under every material, then each beam element's own
                 imgs = jax.vmap(lambda m: kind_images(k, chunk, m))(materials)  # (M, chunk, P, 3)
                 imgs = jnp.transpose(imgs, (0, 3, 1, 2))[state.material]  # (B, 3, chunk, P): own material
                 with_fixed = jnp.einsum("bcnp,bcip->nbci", imgs, rows)  # (chunk, B, 3, K+2)
