@@ -357,7 +357,9 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
             def chunk_costs(chunk, k=k):
                 # these candidates' images under every material, then each beam element's own
                 imgs = jax.vmap(lambda m: kind_images(k, chunk, m))(materials)  # (M, chunk, P, 3)
-                imgs = jnp.transpose(imgs, (0, 3, 1, 2))[state.material]  # (B, 3, chunk, P): own material
+                imgs = jnp.transpose(imgs, (0, 3, 1, 2))  # (M, 3, chunk, P)
+                if num_lights > 1:  # (B, 3, chunk, P); with one light the parents are the materials in order
+                    imgs = imgs[state.material]
                 with_fixed = jnp.einsum("bcnp,bcip->nbci", imgs, rows)  # (chunk, B, 3, K+2)
                 cross, rhs_c = with_fixed[..., :fixed], with_fixed[..., fixed]
                 own = jnp.moveaxis(jnp.sum(imgs * imgs, axis=-1), -1, 0)  # (chunk, B, 3)

@@ -26,11 +26,11 @@ parameters: the point is then within that many standard errors of the optimum (t
 size ``p``, whose rounding in float32 is far below the tolerance -- a test on the change of the residuals, as
 optimistix's Cauchy criterion makes, sits at float32's resolution of the cost and let the step count wander
 between 5 and 18 for draws of one easy capture), or when the Newton decrement ``g^T H^-1 g`` at the current
-point, the chi-square a Gauss-Newton step could still gain, is below `DECREMENT_TOLERANCE` ``sqrt(eps)`` of
-the residual variance: the scaled step measures each parameter with the others held, which along a
-correlated valley is far below its real standard error, while the decrement measures the step in the
-Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted; a non-finite start
-stops at once with ``RESULTS.nonfinite``.
+point, the chi-square a Gauss-Newton step could still gain, and the gain of the step just taken are below
+`DECREMENT_TOLERANCE` ``sqrt(eps)`` of the residual variance: the scaled step measures each parameter with the
+others held, which along a correlated valley is far below its real standard error, while the decrement
+measures the step in the Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted;
+a non-finite start stops at once with ``RESULTS.nonfinite``.
 
 ``init`` evaluates nothing: the first ``step`` evaluates the start (the step is zero, and it is taken if the
 residuals there are finite), so a compiled solve holds one copy of the residual-and-Jacobian code, inside
@@ -69,13 +69,16 @@ ROUNDING_BOUND = 1e4
 # optimistix counts this many steps before the first proposed one: the evaluation of the start.
 EVALUATION_STEPS = 1
 # A solve also stops when the Gauss-Newton step from the current point, measured in the Hessian's own metric
-# (the Newton decrement ``g^T H^-1 g``: the chi-square the step would still gain), is below this many
-# ``sqrt(eps)`` of the residual variance per datum: in float32 4e-3 (the optimum within ~0.06 standard
-# errors in every direction, correlated ones included), in float64 2e-7 (4e-4 standard errors). The step
-# test alone measures steps in Jacobi-scaled units, each parameter's error with the others held, which along
-# a correlated valley (a point light's distance against its intensity) is far below its real error: a
-# directional + point fit at 64² in float32 sat 10-15 steps at a cost that no longer changed (decrement
-# ~1e-3 of the variance: the floor of its rounding there) before the step test ended it.
+# (the Newton decrement ``g^T H^-1 g``: the chi-square the step would still gain), and the chi-square the
+# step just taken gained are both below this many ``sqrt(eps)`` of the residual variance per datum: in
+# float32 4e-3 (the optimum within ~0.06 standard errors in every direction, correlated ones included, where
+# float32 resolves the valley), in float64 2e-7 (4e-4 standard errors). The step test alone measures steps in
+# Jacobi-scaled units, each parameter's error with the others held, which along a correlated valley (a point
+# light's distance against its intensity) is far below its real error: a directional + point fit at 64² in
+# float32 sat 10-15 steps at a cost that no longer changed (decrement ~1e-3 of the variance: the floor of
+# its rounding there) before the step test ended it. On a linear valley of condition ~1e8 (two columns
+# correlated to 1 - 1e-8) float32 resolves the optimum to ~0.15 standard errors only: the solve stops there
+# after 3 steps, where the step test alone ran 40 to 200 (``max_steps``) steps and ended 0.03-0.14 away.
 DECREMENT_TOLERANCE = 12.0
 
 
@@ -193,10 +196,14 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         step = damped_step(hessian, gradient, damping)
         # A start whose residuals or Jacobian are not finite stops at once.
         failed = first & ~finite
+        # Near the optimum: the cost a Gauss-Newton step could still gain (half the Newton decrement) and the
+        # fall of the step just taken are both below the tolerance (the start: its decrement alone). In
+        # float32 a decrement taken one step into a valley of condition ~1e8 came out small 0.14 standard
+        # errors from the optimum; the fall of that step was not.
         decrement = -jnp.dot(gradient, damped_step(hessian, gradient, MIN_DAMPING))
-        variance = jnp.sum(residual ** 2) / residual.shape[0]
-        near_optimum = finite & jnp.isfinite(decrement) \
-            & (decrement <= DECREMENT_TOLERANCE * jnp.sqrt(jnp.finfo(r.dtype).eps) * variance)
+        tolerance = 0.5 * DECREMENT_TOLERANCE * jnp.sqrt(jnp.finfo(r.dtype).eps) * jnp.mean(residual ** 2)
+        settled = first | (accept & (actual <= tolerance))
+        near_optimum = finite & settled & jnp.isfinite(decrement) & (0.5 * decrement <= tolerance)
         costs = state.costs.at[state.recorded].set(0.5 * jnp.sum(residual ** 2), mode="drop") \
             if self.history_length else state.costs
         state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,

@@ -131,3 +131,28 @@ def test_a_small_step_onto_a_flat_plateau_that_raises_the_cost_is_rejected(x64):
     np.testing.assert_array_equal(np.asarray(y), np.asarray(y0))  # rejected: the point stays
     assert float(new_state.damping) > float(state.damping)
     np.testing.assert_array_equal(np.asarray(new_state.residual), np.asarray(state.residual))
+
+
+def test_a_correlated_valley_stops_near_its_optimum_in_float32():
+    """A linear least-squares problem in float32 whose two slope columns are correlated to ~1 - 1e-4 (unit
+    noise): the solve stops, successfully, within 0.05 standard errors of the optimum (Mahalanobis distance,
+    float64 reference) after at most 15 steps. The Jacobi-scaled step test alone took 34 steps here (each
+    parameter's error with the others held is ~1/500 of its real one along the valley); the Newton-decrement
+    stop ends it once the chi-square still to gain is at float32's floor."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 4000)
+    design = np.stack([np.ones_like(t), t, t + 0.1 * t ** 2, np.sin(3.0 * t)], axis=1)
+    data = design @ np.array([1.0, 2.0, -1.0, 0.5]) + rng.normal(size=t.size)
+
+    def residuals(theta, args):
+        return jnp.asarray(design, theta.dtype) @ theta - jnp.asarray(data, theta.dtype)
+
+    solver = FitOptions(linear_solver="structured").make_solver(jnp.float32)
+    solution = jit(lambda y0: optx.least_squares(residuals, solver, y0, max_steps=200, throw=False))(
+        jnp.zeros(4, jnp.float32))
+    optimum = np.linalg.lstsq(design, data, rcond=None)[0]
+    offset = np.asarray(solution.value, np.float64) - optimum
+    distance = float(np.sqrt(offset @ (design.T @ design) @ offset))  # in standard errors
+    assert solution.result == optx.RESULTS.successful
+    steps = int(solution.stats["num_steps"])
+    assert steps <= 15 and distance <= 0.05, (steps, distance)
