@@ -341,6 +341,8 @@ def main(argv=None) -> int:
     cases.sort(key=lambda c: (tuple(p[0] for p in c.placements), c.specular, c.bits, c.views))
     start = time.perf_counter()
     rows = []
+    if args.rows:
+        args.rows.parent.mkdir(parents=True, exist_ok=True)
     sink = args.rows.open("a") if args.rows else None
 
     def record(row):
