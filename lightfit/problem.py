@@ -235,7 +235,9 @@ def build_problem(mesh: Mesh | None, material: Material, observations: list[Obse
     if gbuffers is not None and effects.shading != "pixel":
         raise InvalidSceneError("fit: geometry without a mesh (a normal map) is shaded per pixel only")
     dtype = mesh.vertices.dtype if mesh is not None else gbuffers[0].surface.position.dtype
-    keys = jax.random.split(jax.random.PRNGKey(seed), max(len(observations), 1))
+    # the subset's keys only where a subset is drawn (an eager split cost 0.25 ms of a 64² build's 5 ms)
+    keys = jax.random.split(jax.random.PRNGKey(seed), max(len(observations), 1)) if pixel_fraction < 1 \
+        else None
     given = gbuffers
     gbuffers, photos, usables, counts = [], [], [], []
     for number, view in enumerate(observations):
