@@ -18,11 +18,12 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    (raster-order neighbours of the same view), which is ~1 for a model that explains the photo up to noise
    and grows with any smooth misfit such as a light in the wrong place. An easy capture therefore costs one
    solve, and a vmapped batch does not wait for the slowest of four starts. (`misfit_ratio` is the one
-   place this decision is made.) Then, for a rig with lights of two kinds or more, the **exchange moves**
-   of the best solution (`lightfit.init.exchange_moves`: two lights of different kinds swap places, e.g.
-   a far point light doing a directional light's work and the directional light) are solved, best
-   closed-form cost first; one that lowers the cost becomes the best and its own moves are tried next
-   (`EXCHANGE_TRIES` moves from each solution, at most two solves per light in all).
+   place this decision is made.) Then, for a rig with lights of two kinds, or two point or area lights, the
+   **exchange moves** of the best solution (`lightfit.init.exchange_moves`: two lights swap places, e.g.
+   a far point light doing a directional light's work and the directional light, or two area lights of
+   different sizes each at the other's place) are solved, best closed-form cost first; one that lowers
+   the cost becomes the best and its own moves are tried next (`EXCHANGE_TRIES` moves from each
+   solution, at most two solves per light in all).
 3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
    solved again from itself (the same compiled solve).
 4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
@@ -613,7 +614,8 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     first_rig, first_material = _take(rigs, 0), _take(materials, 0)
     first_param = anchor(first_rig, first_material)  # a placeholder until the first solve
     dtype = problem.observed.dtype
-    # Exchange moves exist for rigs with lights of two kinds or more (static). Each solve of one is a start;
+    # Exchange moves exist for rigs with lights of two kinds, or two point or area lights (static; a move
+    # that only relabels two lights has an infinite closed-form cost and is not solved). Each solve is a start;
     # at most two per light in all, `EXCHANGE_TRIES` from each solution.
     pairs = len(initial.exchange_pairs(free.kinds))
     exchange_budget = 2 * len(free.kinds)

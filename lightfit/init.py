@@ -447,28 +447,42 @@ def _take(tree, index):
 
 
 def exchange_pairs(kinds: tuple[str, ...]) -> tuple[tuple[int, int], ...]:
-    """The pairs ``(i, j)``, ``i < j``, of a rig's lights whose kinds differ: the lights `exchange_moves`
-    swaps (static)."""
-    return tuple((i, j) for i in range(len(kinds)) for j in range(i + 1, len(kinds)) if kinds[i] != kinds[j])
+    """The pairs ``(i, j)``, ``i < j``, of a rig's lights that `exchange_moves` swaps (static): lights of
+    different kinds, and two point or two area lights, whose fixed attributes (attenuation; size, normal and
+    samples) can differ. Two directional lights have nothing to exchange."""
+    return tuple((i, j) for i in range(len(kinds)) for j in range(i + 1, len(kinds))
+                 if kinds[i] != kinds[j] or kinds[i] in ("point", "area"))
+
+
+def _same_fixed_attributes(a, b) -> jnp.ndarray:
+    """Whether two lights of one positioned kind have the same fixed attributes (swapping their places then
+    only relabels them). Jit-able."""
+    if isinstance(a, PointLight):
+        return jnp.all(a.attenuation == b.attenuation)
+    return jnp.asarray(a.samples_per_side == b.samples_per_side) & jnp.all(a.size == b.size) \
+        & jnp.all(a.normal == b.normal)
 
 
 def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambient: bool
                    ) -> tuple[LightRig, jnp.ndarray]:
-    """Starts that exchange the places of two lights of different kinds in a fitted ``rig``: per pair of
-    `exchange_pairs`, the rig with light ``i`` moved to light ``j``'s direction from the object center and
-    ``j`` to ``i``'s, and closed-form intensities of every light (`solve_intensities`). Between two
-    positioned lights the positions are exchanged; a positioned light that takes a directional light's place
-    goes to the rung of `DISTANCE_LADDER` whose closed-form cost is lowest.
+    """Starts that exchange the places of two lights in a fitted ``rig``: per pair of `exchange_pairs`, the
+    rig with light ``i`` moved to light ``j``'s direction from the object center and ``j`` to ``i``'s, each
+    keeping its own fixed attributes, and closed-form intensities of every light (`solve_intensities`).
+    Between two positioned lights the positions are exchanged; a positioned light that takes a directional
+    light's place goes to the rung of `DISTANCE_LADDER` whose closed-form cost is lowest. A swap of two
+    lights of one kind with the same fixed attributes only relabels them: its cost is ``inf`` (not solved).
 
     Why: a rig's kinds are known but not which light plays which part, and a fit can settle with the parts
     dealt wrong: a point or area light run out to a hundred radii does a directional light's work (far
     lights look parallel) while the directional light, left with no part, sits dim in a corner; or a point
-    and an area light each take the other's place. Each is a local minimum the solver cannot leave (the
-    lights would have to pass through each other), and the search, which places lights on the grid one at a
-    time, does not see it. Exchanging the two is one step to the right basin. Where it falls short: lights
-    of one kind have no parts to exchange; and where the wrong deal also merged two true lights into one
-    (two area lights 15 degrees apart covered by one, the other doing the directional light's work), the
-    exchanged light must also be moved to the merged pair, which takes a search over its place, not a swap.
+    and an area light each take the other's place; or two area lights of different sizes and orientations
+    each sit at the other's place (seen: the randomized recovery suite's scene 293, 0.15 degrees from the
+    true directions and its chi-square 287 above the true rig's, reported adequate). Each is a local minimum
+    the solver cannot leave (the lights would have to pass through each other), and the search, which places
+    lights on the grid one at a time, does not see it. Exchanging the two is one step to the right basin.
+    Where it falls short: where the wrong deal also merged two true lights into one (two area lights 15
+    degrees apart covered by one, the other doing the directional light's work), the exchanged light must
+    also be moved to the merged pair, which takes a search over its place, not a swap.
 
     Returns:
         the moved rigs stacked ``(M,)`` for the ``M`` pairs, and their closed-form costs ``(M,)``. Jit-able.
@@ -480,11 +494,13 @@ def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambi
                           for light in rig.lights])  # (K,) (unused for directional lights)
     # Every option (pair, rung) as per-light directions and distances, so one vmapped solve scores them all:
     # a positioned light that takes a directional light's place at each rung, two positioned lights once.
-    directions, distances, first = [], [], []
+    directions, distances, first, relabel = [], [], [], []
     for i, j in exchange_pairs(rig.kinds):
         swap = np.arange(len(rig.lights))
         swap[[i, j]] = j, i
         first.append(len(directions))
+        same = rig.kinds[i] == rig.kinds[j]
+        relabel.append(_same_fixed_attributes(rig.lights[i], rig.lights[j]) if same else jnp.asarray(False))
         if "directional" in (rig.kinds[i], rig.kinds[j]):
             for r in range(len(DISTANCE_LADDER)):
                 directions.append(toward[swap])
@@ -503,7 +519,7 @@ def exchange_moves(problem: Problem, rig: LightRig, material: Material, fit_ambi
     bounds = first + [costs.shape[0]]
     best = jnp.stack([start + jnp.argmin(costs[start:end])
                       for start, end in zip(bounds[:-1], bounds[1:], strict=True)])
-    return _take(options, best), costs[best]
+    return _take(options, best), jnp.where(jnp.stack(relabel), jnp.inf, costs[best])
 
 
 def _distance(light, center: jnp.ndarray) -> jnp.ndarray:

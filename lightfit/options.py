@@ -61,8 +61,9 @@ class FitOptions:
             many distinct rigs; the best is solved first, and with several lights the first ``n_starts``;
             the next ones (up to ``2 n_starts``) only while the fit so far is not adequate (its misfit
             ratio is above ``search_misfit``), so an easy capture costs one solve. A rig with lights of
-            two kinds or more then solves up to two exchange moves of its best solution (two lights
-            swapped: `lightfit.init.exchange_moves`); the result's ``starts`` counts those solves too.
+            two kinds, or two point or area lights whose fixed attributes differ, then solves up to two
+            exchange moves of its best solution (two lights swapped: `lightfit.init.exchange_moves`); the
+            result's ``starts`` counts those solves too.
         n_candidates: candidate light directions of the search's grid (a Fibonacci set over the camera side;
             point and area lights at every rung of a distance ladder, all crossed with a few shininess
             values; the starts solved first then begin at the shininess of a finer scan their closed-form

@@ -7,7 +7,8 @@
   says ``inadequate`` with the reduced chi-square, ``success`` is false and ``lightfit fit`` exits 1;
 * a rig fitted with the parts of two lights dealt wrong (a far point light doing a directional light's work,
   the directional light where the point light is) is dealt back by the exchange moves
-  (`lightfit.init.exchange_moves`), which the engine solves from after the search;
+  (`lightfit.init.exchange_moves`), which the engine solves from after the search; so are two area lights
+  of different shapes, each at the other's place;
 * a small subset of the randomized recovery suite (`benchmarks/recovery.py`; the full run is a benchmark).
 """
 
@@ -160,6 +161,68 @@ def test_exchange_moves_deal_the_parts_back(dealt_wrong):
     true_cost = float(score(problem, truth, material, fit_ambient=True)[1])
     assert float(costs[0]) < true_cost + 0.25 * (wrong_cost - true_cost), (float(costs[0]), true_cost,
                                                                           wrong_cost)
+
+
+TO_WIDE = np.array([0.15, 0.1, 0.98]) / np.linalg.norm([0.15, 0.1, 0.98])
+TO_SMALL = np.array([-0.55, -0.3, 0.78]) / np.linalg.norm([-0.55, -0.3, 0.78])
+
+
+def _area(direction, distance, size, intensity, facing=None):
+    """An area light ``distance`` radii toward ``direction``, facing ``-facing`` (default: the center)."""
+    facing = direction if facing is None else facing
+    return lf.AreaLight(center=distance * direction, normal=-facing, size=(size, size),
+                        intensity=(intensity,) * 3, samples_per_side=3)
+
+
+@pytest.fixture(scope="module")
+def areas_dealt_wrong(icosphere):
+    """A diffuse unit sphere (40^2, 16-bit linear, shot + read noise) under a wide (1.6) area light near the
+    camera axis and a small (0.5) one 50 degrees away, each 3 radii out and facing the center; its problem,
+    material, the true rig and the rig with the two dealt wrong (each at the other's place, with its own
+    size and orientation: the recovery suite's scene 293)."""
+    from data_synth.noise import apply_noise, decode
+
+    mesh = icosphere(subdivisions=4)
+    material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
+    ambient = lf.AmbientLight((0.03, 0.03, 0.03))
+    truth = lf.LightRig([_area(TO_WIDE, 3.0, 1.6, 2.0), _area(TO_SMALL, 3.0, 0.5, 8.0)], ambient)
+    wrong = lf.LightRig([_area(TO_SMALL, 3.0, 1.6, 2.0, facing=TO_WIDE),
+                         _area(TO_WIDE, 3.0, 0.5, 8.0, facing=TO_SMALL)], ambient)
+    camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
+    noise = lf.NoiseModel(gain=2e-4, read_sigma=2e-3, bit_depth=16, srgb=False)
+    clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=truth), camera))
+    photo = decode(apply_noise(clean, noise, np.random.default_rng(5)), noise)
+    effects, _, _ = prepare(mesh, material, kinds=truth.kinds, fit_shininess=False)
+    problem, _ = lf.build_problem(mesh, material, [lf.Observation(camera, np.asarray(photo, np.float32))],
+                                  effects, lf.Sensor(), noise)
+    return problem, material, truth, wrong
+
+
+def test_exchange_moves_swap_two_area_lights_of_different_shapes(areas_dealt_wrong):
+    """Two area lights of different sizes and orientations, each at the other's place: the one exchange move
+    puts each back at its own place (keeping its size and orientation), and its closed-form cost is far
+    below the wrong rig's. Two area lights of the same shape only relabel: that move is not offered (cost
+    inf)."""
+    problem, material, truth, wrong = areas_dealt_wrong
+    moves = jit(exchange_moves, static_argnames="fit_ambient")
+    moved, costs = moves(problem, wrong, material, fit_ambient=True)
+    assert costs.shape == (1,)
+    center = np.asarray(problem.center)
+    for fitted, true in zip(moved.lights, truth.lights, strict=True):
+        np.testing.assert_allclose(np.asarray(fitted.center)[0] - center, np.asarray(true.center) - center,
+                                   atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fitted.size)[0], np.asarray(true.size))
+    score = jit(solve_intensities, static_argnames="fit_ambient")
+    wrong_cost = float(score(problem, wrong, material, fit_ambient=True)[1])
+    true_cost = float(score(problem, truth, material, fit_ambient=True)[1])
+    assert wrong_cost - true_cost > 100.0, (wrong_cost, true_cost)  # the wrong deal is clearly worse
+    assert float(costs[0]) < true_cost + 0.05 * (wrong_cost - true_cost), (float(costs[0]), true_cost,
+                                                                          wrong_cost)
+
+    twins = lf.LightRig([_area(TO_WIDE, 3.0, 1.0, 2.0, facing=TO_WIDE),
+                         _area(TO_SMALL, 3.0, 1.0, 8.0, facing=TO_WIDE)], truth.ambient)
+    _, twin_costs = moves(problem, twins, material, fit_ambient=True)
+    assert np.isposinf(np.asarray(twin_costs)).all()
 
 
 def test_the_engine_solves_the_exchange_after_the_search(dealt_wrong):
