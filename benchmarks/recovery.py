@@ -353,7 +353,10 @@ def main(argv=None) -> int:
             sink.flush()
 
     if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        # A worker is replaced after two chunks: each scene structure compiles its own programs, and a process
+        # that had compiled ~50 scenes' worth (~40 min) ran out of memory maps (vm.max_map_count, 65530) and
+        # died in LLVM ("Cannot allocate memory"), losing its chunk.
+        with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=2) as pool:
             chunk = max(1, len(cases) // (4 * args.workers))
             for row in pool.imap_unordered(_worker, [(case, overrides) for case in cases], chunksize=chunk):
                 record(row)

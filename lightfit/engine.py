@@ -615,8 +615,8 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
     first_param = anchor(first_rig, first_material)  # a placeholder until the first solve
     dtype = problem.observed.dtype
     # Exchange moves exist for rigs with lights of two kinds, or two point or area lights (static; a move
-    # that only relabels two lights has an infinite closed-form cost and is not solved). Each solve is a start;
-    # at most two per light in all, `EXCHANGE_TRIES` from each solution.
+    # that only relabels two lights has an infinite closed-form cost and is not solved). Each solve is a
+    # start; at most two per light in all, `EXCHANGE_TRIES` from each solution.
     pairs = len(initial.exchange_pairs(free.kinds))
     exchange_budget = 2 * len(free.kinds)
     no_moves = (jax.tree_util.tree_map(lambda x: jnp.zeros((max(pairs, 1),) + x.shape, x.dtype), first_rig),
