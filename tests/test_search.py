@@ -117,29 +117,37 @@ TO_DIRECTIONAL = np.array([-0.45, 0.35, 0.82]) / np.linalg.norm([-0.45, 0.35, 0.
 TO_POINT = np.array([0.6, -0.25, 0.76]) / np.linalg.norm([0.6, -0.25, 0.76])
 
 
-@pytest.fixture(scope="module")
-def dealt_wrong(icosphere):
-    """A diffuse unit sphere (40^2, 16-bit linear, shot + read noise) under one directional light and one
-    point light at 3 radii, 80 degrees apart; its problem, free parameters, material and noise, the true
-    rig, and the rig with the parts dealt wrong: the point light 100 radii out toward the directional
-    light, the directional light toward the point light."""
+DEALT_MATERIAL = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
+DEALT_AMBIENT = lf.AmbientLight((0.03, 0.03, 0.03))
+
+
+def _photographed(mesh, truth, seed: int):
+    """``truth`` photographed on the diffuse ``DEALT_MATERIAL`` (40^2, 16-bit linear, shot + read noise, drawn
+    from ``seed``): the built problem, the free parameters and the noise model."""
     from data_synth.noise import apply_noise, decode
 
-    mesh = icosphere(subdivisions=4)
-    material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
-    ambient = lf.AmbientLight((0.03, 0.03, 0.03))
-    truth = lf.LightRig([lf.DirectionalLight(TO_DIRECTIONAL, (0.6, 0.55, 0.5)),
-                         lf.PointLight(3.0 * TO_POINT, (5.0, 5.0, 5.0))], ambient)
-    wrong = lf.LightRig([lf.DirectionalLight(TO_POINT, (0.5, 0.5, 0.5)),
-                         lf.PointLight(100.0 * TO_DIRECTIONAL, (5000.0, 5000.0, 5000.0))], ambient)
     camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
     noise = lf.NoiseModel(gain=2e-4, read_sigma=2e-3, bit_depth=16, srgb=False)
-    clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=truth), camera))
-    photo = decode(apply_noise(clean, noise, np.random.default_rng(3)), noise)
-    effects, free, _ = prepare(mesh, material, kinds=truth.kinds, fit_shininess=False)
-    problem, _ = lf.build_problem(mesh, material, [lf.Observation(camera, np.asarray(photo, np.float32))],
-                                  effects, lf.Sensor(), noise)
-    return problem, free, material, noise, truth, wrong
+    clean = np.asarray(lf.render(lf.Scene(mesh, DEALT_MATERIAL, rig=truth), camera))
+    photo = decode(apply_noise(clean, noise, np.random.default_rng(seed)), noise)
+    effects, free, _ = prepare(mesh, DEALT_MATERIAL, kinds=truth.kinds, fit_shininess=False)
+    observation = lf.Observation(camera, np.asarray(photo, np.float32))
+    problem, _ = lf.build_problem(mesh, DEALT_MATERIAL, [observation], effects, lf.Sensor(), noise)
+    return problem, free, noise
+
+
+@pytest.fixture(scope="module")
+def dealt_wrong(icosphere):
+    """A diffuse unit sphere (`_photographed`) under one directional light and one point light at 3 radii, 80
+    degrees apart; its problem, free parameters, material and noise, the true rig, and the rig with the parts
+    dealt wrong: the point light 100 radii out toward the directional light, the directional light toward
+    the point light."""
+    truth = lf.LightRig([lf.DirectionalLight(TO_DIRECTIONAL, (0.6, 0.55, 0.5)),
+                         lf.PointLight(3.0 * TO_POINT, (5.0, 5.0, 5.0))], DEALT_AMBIENT)
+    wrong = lf.LightRig([lf.DirectionalLight(TO_POINT, (0.5, 0.5, 0.5)),
+                         lf.PointLight(100.0 * TO_DIRECTIONAL, (5000.0, 5000.0, 5000.0))], DEALT_AMBIENT)
+    problem, free, noise = _photographed(icosphere(subdivisions=4), truth, seed=3)
+    return problem, free, DEALT_MATERIAL, noise, truth, wrong
 
 
 def test_exchange_moves_deal_the_parts_back(dealt_wrong):
@@ -176,26 +184,15 @@ def _area(direction, distance, size, intensity, facing=None):
 
 @pytest.fixture(scope="module")
 def areas_dealt_wrong(icosphere):
-    """A diffuse unit sphere (40^2, 16-bit linear, shot + read noise) under a wide (1.6) area light near the
-    camera axis and a small (0.5) one 50 degrees away, each 3 radii out and facing the center; its problem,
-    material, the true rig and the rig with the two dealt wrong (each at the other's place, with its own
-    size and orientation: the recovery suite's scene 293)."""
-    from data_synth.noise import apply_noise, decode
-
-    mesh = icosphere(subdivisions=4)
-    material = lf.Material(ka=1.0, kd=(0.7, 0.65, 0.6), ks=0.0, shininess=1.0)
-    ambient = lf.AmbientLight((0.03, 0.03, 0.03))
-    truth = lf.LightRig([_area(TO_WIDE, 3.0, 1.6, 2.0), _area(TO_SMALL, 3.0, 0.5, 8.0)], ambient)
+    """A diffuse unit sphere (`_photographed`) under a wide (1.6) area light near the camera axis and a small
+    (0.5) one 50 degrees away, each 3 radii out and facing the center; its problem, material, the true rig
+    and the rig with the two dealt wrong (each at the other's place, with its own size and orientation: the
+    recovery suite's scene 293)."""
+    truth = lf.LightRig([_area(TO_WIDE, 3.0, 1.6, 2.0), _area(TO_SMALL, 3.0, 0.5, 8.0)], DEALT_AMBIENT)
     wrong = lf.LightRig([_area(TO_SMALL, 3.0, 1.6, 2.0, facing=TO_WIDE),
-                         _area(TO_WIDE, 3.0, 0.5, 8.0, facing=TO_SMALL)], ambient)
-    camera = lf.Camera.look_at((0.0, 0.0, 3.0), width=40, height=40, fov_y_degrees=45)
-    noise = lf.NoiseModel(gain=2e-4, read_sigma=2e-3, bit_depth=16, srgb=False)
-    clean = np.asarray(lf.render(lf.Scene(mesh, material, rig=truth), camera))
-    photo = decode(apply_noise(clean, noise, np.random.default_rng(5)), noise)
-    effects, _, _ = prepare(mesh, material, kinds=truth.kinds, fit_shininess=False)
-    problem, _ = lf.build_problem(mesh, material, [lf.Observation(camera, np.asarray(photo, np.float32))],
-                                  effects, lf.Sensor(), noise)
-    return problem, material, truth, wrong
+                         _area(TO_WIDE, 3.0, 0.5, 8.0, facing=TO_SMALL)], DEALT_AMBIENT)
+    problem, _, _ = _photographed(icosphere(subdivisions=4), truth, seed=5)
+    return problem, DEALT_MATERIAL, truth, wrong
 
 
 def test_exchange_moves_swap_two_area_lights_of_different_shapes(areas_dealt_wrong):
