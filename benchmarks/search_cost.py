@@ -4,7 +4,11 @@ global-basin fraction versus the search budget (the accuracy-costs-time curve of
     PYTHONPATH=. python benchmarks/search_cost.py cost [--sizes 64,128,256] [--lights 1,2,3,4]
         [--candidates 32,64,128] [--out benchmarks/results]
     PYTHONPATH=. python benchmarks/search_cost.py budget --count 60 --workers 14 [--candidates 16,32,64,128]
-        [--starts 2] [--out benchmarks/results]
+        [--starts 2] [--out benchmarks/results] [--resume PARTIAL.csv]
+    PYTHONPATH=. python benchmarks/search_cost.py {cost,budget} --report-from PARTIAL.csv --tag TAG
+
+A run cut short (a device call's time limit) leaves its rows so far in the CSV: ``--report-from`` writes the
+report of those rows, and ``budget --resume`` keeps them and runs only the fits still missing.
 
 **cost** (one device, the default backend): a sphere (data_synth ``sphere``), one view, Phong ``n`` = 40 with
 the shininess fitted, read noise 0.005 + shot noise, 16-bit linear; rigs of 1-4 lights of mixed kinds
@@ -147,23 +151,27 @@ def _budget_case(args):
 
 
 def budget_rows(count: int, seed: int, candidates, starts, workers: int, partial: Path | None = None,
-                machine: dict | None = None) -> list[dict]:
+                machine: dict | None = None, earlier: list[dict] = ()) -> list[dict]:
     """Every budget's fits of the scenes; with ``partial`` the rows so far are rewritten there after each
-    fit (a run cut short keeps what it measured: ``--report-from`` summarizes it)."""
+    fit (a run cut short keeps what it measured: ``--report-from`` summarizes it, ``--resume`` goes on
+    with it). Fits already in ``earlier`` (same scene and budget, no error) are kept, not run again."""
     from benchmarks.recovery import draw_cases
 
     cases = [case for case in draw_cases(4 * count, seed) if len(case.placements) >= 2][:count]
-    jobs = [(case, dict(n_candidates=c, n_starts=s)) for c in candidates for s in starts for case in cases]
+    done = {(row["index"], row["n_candidates"], row["n_starts"]) for row in earlier if "error" not in row}
+    jobs = [(case, dict(n_candidates=c, n_starts=s)) for c in candidates for s in starts for case in cases
+            if (case.index, c, s) not in done]
     # The heaviest scenes first, so the pool's last minutes are not one worker's long fit.
     jobs.sort(key=lambda job: -len(job[0].placements))
     context = multiprocessing.get_context("spawn")
     with context.Pool(workers, maxtasksperchild=8) as pool:
-        rows = []
+        rows = [row for row in earlier if (row["index"], row["n_candidates"], row["n_starts"]) in done]
+        total = len(rows) + len(jobs)
         for row in pool.imap_unordered(_budget_case, jobs):
             rows.append(row)
             if partial is not None:
                 write_csv(partial, rows, machine or {})
-            print(f"[{len(rows)}/{len(jobs)}] scene {row['index']} dirs {row['n_candidates']} starts "
+            print(f"[{len(rows)}/{total}] scene {row['index']} dirs {row['n_candidates']} starts "
                   f"{row['n_starts']}: {'error ' + row['error'] if 'error' in row else row['global_basin']}",
                   flush=True)
     return sorted(rows, key=lambda r: (r["n_candidates"], r["n_starts"], r["index"]))
@@ -188,6 +196,11 @@ def budget_summary(rows: list[dict]) -> list[dict]:
     return summary
 
 
+def _setup(part: str) -> str:
+    """The module docstring's paragraph on ``part`` (the report's setup section)."""
+    return next(text for text in __doc__.split("\n\n") if text.startswith(f"**{part}**"))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("part", choices=("cost", "budget"))
@@ -204,7 +217,9 @@ def main(argv=None) -> int:
     parser.add_argument("--machine-note", default="", help="a line about the machine for the report")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     parser.add_argument("--report-from", type=Path, default=None,
-                        help="budget: summarize this CSV of an earlier (possibly cut short) run instead")
+                        help="summarize this CSV of an earlier (possibly cut short) run instead")
+    parser.add_argument("--resume", type=Path, default=None,
+                        help="budget: keep this CSV's fits (an earlier run cut short) and run only the rest")
     args = parser.parse_args(argv)
     ints = lambda text: [int(v) for v in text.split(",") if v]  # noqa: E731
     machine = machine_info(False)
@@ -212,25 +227,33 @@ def main(argv=None) -> int:
         machine["note"] = args.machine_note
     start = time.perf_counter()
     if args.part == "cost":
-        rows = cost_rows(ints(args.sizes), ints(args.lights), ints(args.candidates or "64"), args.repeats,
-                         partial=output_path(args.out, "search_cost", ".csv", args.tag), machine=machine)
+        if args.report_from is not None:  # the rows of an earlier run (one cut short: its partial CSV)
+            rows = read_csv(args.report_from)
+            machine = read_machine(args.report_from) | {"summarized_from": str(args.report_from)}
+        else:
+            rows = cost_rows(ints(args.sizes), ints(args.lights), ints(args.candidates or "64"), args.repeats,
+                             partial=output_path(args.out, "search_cost", ".csv", args.tag), machine=machine)
         stem, title = "search_cost", "Search cost versus rig size and resolution"
         columns = [(c, c) for c in ("kinds", "size", "pixels", "scoring_pixels", "n_candidates",
                                     "search_first_s", "search_steady_s", "engine_first_s", "engine_steady_s",
                                     "search_share", "starts_solved", "steps")]
-        sections = [("Setup", __doc__.split("\n\n")[2]), ("Rows", markdown_table(rows, columns))]
+        sections = [("Setup", _setup("cost")), ("Rows", markdown_table(rows, columns))]
     else:
         csv_path = output_path(args.out, "search_budget", ".csv", args.tag)
         if args.report_from is not None:
             rows = [row for row in read_csv(args.report_from)]
             machine = read_machine(args.report_from) | {"summarized_from": str(args.report_from)}
         else:
+            earlier = read_csv(args.resume) if args.resume is not None else []
+            if args.resume is not None:
+                machine["resumed_from"] = f"{args.resume} ({len(earlier)} fits kept)"
             rows = budget_rows(args.count, args.seed, ints(args.candidates or "16,32,64,128"),
-                               ints(args.starts), args.workers, partial=csv_path, machine=machine)
+                               ints(args.starts), args.workers, partial=csv_path, machine=machine,
+                               earlier=earlier)
         summary = budget_summary(rows)
         stem, title = "search_budget", "Global-basin fraction versus search budget"
         columns = [(c, c) for c in summary[0]]
-        sections = [("Setup", __doc__.split("\n\n")[3]), ("Summary", markdown_table(summary, columns))]
+        sections = [("Setup", _setup("budget")), ("Summary", markdown_table(summary, columns))]
     if args.report_from is None:
         machine["wall_s"] = round(time.perf_counter() - start, 1)
     tag = args.tag
