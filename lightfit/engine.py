@@ -23,7 +23,8 @@ What runs on the device, for each member of a batch (a single fit is a batch of 
    a far point light doing a directional light's work and the directional light, or two area lights of
    different sizes each at the other's place) are solved, best closed-form cost first; one that lowers
    the cost becomes the best and its own moves are tried next (`EXCHANGE_TRIES` moves from each
-   solution, at most two solves per light in all).
+   solution, at most two solves per light in all). A solve after the first whose cost is still
+   `ABANDON_MARGIN` above the best solution's after `lightfit.solver.ABANDON_AFTER` steps is given up.
 3. **Re-weighting.** With shot noise the weights are recomputed at the fitted model and the solution is
    solved again from itself (the same compiled solve).
 4. **Assessment.** Re-anchored at the solution: residuals, Jacobian, covariance (column-equilibrated QR +
@@ -261,18 +262,22 @@ def records_history(options: FitOptions, dtype) -> bool:
     return isinstance(engine_solver(options, dtype), NormalLevenbergMarquardt)
 
 
-def solve_one(problem: Problem, param: Parameterization, options: FitOptions):
+def solve_one(problem: Problem, param: Parameterization, options: FitOptions,
+              abandon_cost: Array | None = None):
     """One nonlinear solve from ``param``'s anchor: the parameterization (Jacobi-scaled, unless the solver
     scales the columns itself, as `NormalLevenbergMarquardt` does), ``theta`` in its coordinates, the cost
     ``0.5 chi2`` (``inf`` if not finite), the whitened residuals ``(3 P,)``, the status index, the step
     count, and the convergence history: ``(costs (max_steps + 1,), count)`` when the solver keeps one
-    (`records_history`), else ``(costs (1,) NaN, 0)``."""
+    (`records_history`), else ``(costs (1,) NaN, 0)``. ``abandon_cost``: with the default solver, stop
+    after `lightfit.solver.ABANDON_AFTER` steps if the cost is still above it (``inf``: never)."""
     solver = engine_solver(options, problem.observed.dtype)
     if not isinstance(solver, NormalLevenbergMarquardt):
         param = jacobi_scaled(problem, param, options)
     evaluation = _evaluation_steps(solver)
+    runtime = {"abandon_cost": abandon_cost} \
+        if abandon_cost is not None and isinstance(solver, NormalLevenbergMarquardt) else None
     solution = optx.least_squares(solver_residuals(options), solver, param.zeros(), args=(problem, param),
-                                  max_steps=options.max_steps + evaluation, throw=False)
+                                  options=runtime, max_steps=options.max_steps + evaluation, throw=False)
     theta = solution.value
     if isinstance(solver, NormalLevenbergMarquardt):  # it holds the residuals at its solution
         r = solution.state.residual
@@ -596,14 +601,21 @@ _SEARCH, _EXCHANGE, _REWEIGHT, _DONE = range(4)
 # rounding only).
 EXCHANGE_TRIES = 2
 EXCHANGE_GAIN = 1e-4
+# A solve of a start or of an exchange move whose cost is still this fraction above the best solution's
+# after `lightfit.solver.ABANDON_AFTER` steps is given up: it would not be kept. A start in a wrong basin
+# takes the longest to converge (40-100 steps where the global basin's start takes 10-30, in directional +
+# point rigs on a sphere), and solving such starts to the end was most of a multi-light fit's steps.
+ABANDON_MARGIN = 0.25
 
 
 def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, start_costs: Array,
-                      free: FreeParameters, options: FitOptions, thresholds: Thresholds):
+                      free: FreeParameters, options: FitOptions, thresholds: Thresholds,
+                      abandon_margin: float = ABANDON_MARGIN):
     """The search's solves, the exchange moves and the re-weighting (module docstring, steps 2-3) from
     `select_starts`' ranked starts: the final weights, the solution's parameterization and ``theta``, its
     status index, the solver steps over every solve, the number of starts solved (exchange moves
-    included) and the solution's solve's history (`solve_one`)."""
+    included; abandoned solves too) and the solution's solve's history (`solve_one`). ``abandon_margin``:
+    see `ABANDON_MARGIN` (``inf``: every solve runs to its end)."""
     problem = member.problem
     count = start_costs.shape[0]
     reweight = options.reweight & (member.noise.gain > 0)
@@ -659,7 +671,11 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
                                  anchor(_take(moved, jnp.minimum(tried, pairs - 1)), moved_material))
         param = _tree_select(searching | exchanging, start, anchor(best_rig, best_material))
         current = problem.with_weights(weights)
-        param, theta, cost, r, status, taken, history = solve_one(current, param, options)
+        # A start or exchange move still far above the best solution after a few steps is given up (it
+        # would not be kept; the first solve has no best to catch). The re-weighting solve, from the best
+        # itself, always runs to its end.
+        abandon = jnp.where(searching | exchanging, (1.0 + abandon_margin) * best_cost, jnp.inf)
+        param, theta, cost, r, status, taken, history = solve_one(current, param, options, abandon)
         misfit = misfit_ratio(current, r, free.size)
         better = jnp.where(searching, cost < best_cost,
                            jnp.where(exchanging, cost < (1 - EXCHANGE_GAIN) * best_cost, jnp.isfinite(cost)))

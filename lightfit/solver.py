@@ -32,6 +32,11 @@ others held, which along a correlated valley is far below its real standard erro
 measures the step in the Hessian's own metric. A point of non-finite residuals or Jacobian is never accepted;
 a non-finite start stops at once with ``RESULTS.nonfinite``.
 
+With ``options={"abandon_cost": c}`` (``optimistix.least_squares``' runtime options; a scalar array) a solve
+also stops once it has taken `ABANDON_AFTER` steps and its cost is still above ``c``: the engine's solve loop
+gives up on a start or exchange move that cannot catch the best solution so far (`lightfit.engine`). Its
+status is then successful, and its cost says why it stopped.
+
 ``init`` evaluates nothing: the first ``step`` evaluates the start (the step is zero, and it is taken if the
 residuals there are finite), so a compiled solve holds one copy of the residual-and-Jacobian code, inside
 its loop, not a second one before it (that copy was ~12% of a whole fit's program and of its compile time).
@@ -80,6 +85,8 @@ EVALUATION_STEPS = 1
 # correlated to 1 - 1e-8) float32 resolves the optimum to ~0.15 standard errors only: the solve stops there
 # after 3 steps, where the step test alone ran 40 to 200 (``max_steps``) steps and ended 0.03-0.14 away.
 DECREMENT_TOLERANCE = 12.0
+# Proposed steps after which a solve with an ``abandon_cost`` option stops if its cost is still above it.
+ABANDON_AFTER = 10
 
 
 class _State(eqx.Module):
@@ -95,6 +102,7 @@ class _State(eqx.Module):
     result: optx.RESULTS
     costs: Float[Array, " H"]  # the cost after each step, the start's first (NaN past `recorded`)
     recorded: Int[Array, ""]
+    proposed: Int[Array, ""]  # steps proposed so far (the start's evaluation not counted)
 
 
 def _column_norms(gram: Float[Array, "p p"]) -> Float[Array, " p"]:
@@ -161,7 +169,8 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                       damping=jnp.asarray(INITIAL_DAMPING, dtype), growth=jnp.asarray(2.0, dtype),
                       step=jnp.zeros(p, dtype), evaluated=jnp.asarray(False), terminate=jnp.asarray(False),
                       result=optx.RESULTS.successful,
-                      costs=jnp.full(self.history_length, jnp.nan, f_struct.dtype), recorded=jnp.array(0))
+                      costs=jnp.full(self.history_length, jnp.nan, f_struct.dtype), recorded=jnp.array(0),
+                      proposed=jnp.array(0))
 
     def step(self, fn, y, args, options: dict[str, Any], state: _State, tags):
         first = ~state.evaluated  # the evaluation of the start: its step is zero
@@ -204,14 +213,19 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         tolerance = 0.5 * DECREMENT_TOLERANCE * jnp.sqrt(jnp.finfo(r.dtype).eps) * jnp.mean(residual ** 2)
         settled = first | (accept & (actual <= tolerance))
         near_optimum = finite & settled & jnp.isfinite(decrement) & (0.5 * decrement <= tolerance)
-        costs = state.costs.at[state.recorded].set(0.5 * jnp.sum(residual ** 2), mode="drop") \
-            if self.history_length else state.costs
+        cost = 0.5 * jnp.sum(residual ** 2)
+        costs = state.costs.at[state.recorded].set(cost, mode="drop") if self.history_length else state.costs
+        proposed = state.proposed + ~first
+        # A solve the caller would discard anyway (module docstring): still above its abandon cost.
+        abandoned = (proposed >= ABANDON_AFTER) & (cost > options["abandon_cost"]) \
+            if "abandon_cost" in options else jnp.array(False)
         state = _State(residual=residual, hessian=hessian, gradient=gradient, column_scale=scale,
                        damping=damping, growth=jnp.minimum(growth, 1e10), step=step,
                        evaluated=jnp.asarray(True),
-                       terminate=failed | near_optimum | self._small(step, y, scale),
+                       terminate=failed | near_optimum | abandoned | self._small(step, y, scale),
                        result=optx.RESULTS.where(failed, optx.RESULTS.nonfinite, state.result),
-                       costs=costs, recorded=jnp.minimum(state.recorded + 1, self.history_length))
+                       costs=costs, recorded=jnp.minimum(state.recorded + 1, self.history_length),
+                       proposed=proposed)
         return y, state, None
 
     def terminate(self, fn, y, args, options, state: _State, tags):

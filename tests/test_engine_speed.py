@@ -13,7 +13,7 @@ from scipy.optimize import least_squares
 
 from lightfit.compiler import jit
 from lightfit.options import FitOptions
-from lightfit.solver import EVALUATION_STEPS, NormalLevenbergMarquardt
+from lightfit.solver import ABANDON_AFTER, EVALUATION_STEPS, NormalLevenbergMarquardt
 
 # A small nonlinear least-squares problem: two exponentials with offsets, parameters of very different scales.
 _T = np.linspace(0.0, 4.0, 200)
@@ -156,3 +156,30 @@ def test_a_correlated_valley_stops_near_its_optimum_in_float32():
     assert solution.result == optx.RESULTS.successful
     steps = int(solution.stats["num_steps"])
     assert steps <= 15 and distance <= 0.05, (steps, distance)
+
+
+def test_a_solve_still_above_its_abandon_cost_stops_after_a_few_steps():
+    """With the runtime option ``abandon_cost`` (the engine's solve loop giving up on a start that cannot
+    catch its best solution) the solve stops after `ABANDON_AFTER` proposed steps while its cost is above
+    it; without the option, or with an infinite one, the same solve runs to its optimum. Rosenbrock's
+    valley from (-1.2, 1) takes LM well over ten steps."""
+
+    def rosenbrock(y, args):
+        return jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0]])
+
+    solver = NormalLevenbergMarquardt(rtol=1e-8, atol=1e-8)
+    y0 = jnp.array([-1.2, 1.0])
+
+    def solve(options):
+        return jit(lambda y: optx.least_squares(rosenbrock, solver, y, options=options, max_steps=200,
+                                                throw=False))(y0)
+
+    full = solve(None)
+    assert full.result == optx.RESULTS.successful
+    np.testing.assert_allclose(np.asarray(full.value), [1.0, 1.0], atol=1e-4)
+    assert int(full.stats["num_steps"]) > ABANDON_AFTER + EVALUATION_STEPS + 2
+    endless = solve({"abandon_cost": jnp.array(jnp.inf)})
+    assert int(endless.stats["num_steps"]) == int(full.stats["num_steps"])
+    given_up = solve({"abandon_cost": jnp.array(0.0)})  # no point is below a cost of 0
+    assert int(given_up.stats["num_steps"]) == ABANDON_AFTER + EVALUATION_STEPS
+    assert float(0.5 * jnp.sum(given_up.state.residual ** 2)) > 0.0

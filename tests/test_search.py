@@ -349,3 +349,42 @@ def test_the_first_start_begins_at_the_shininess_its_cost_prefers(icosphere):
     for rung in (20.0, *SHININESS_LADDER):
         at_rung = eqx.tree_at(lambda m: m.shininess, guess, jnp.asarray(rung, jnp.float32))
         assert start_cost < float(solve_intensities(problem, rig, at_rung, True)[1]), rung
+
+
+def test_giving_up_on_hopeless_solves_keeps_the_solution_and_saves_steps():
+    """A Phong sphere under two directional lights and a point light (64², 16-bit linear, n fitted; a scene
+    of `benchmarks/search_cost.py`): the engine's solve loop with the default `ABANDON_MARGIN` (a further
+    start or exchange move still 25% above the best solution after ten steps is given up) ends at the same
+    solution as the loop that solves every start and move to its end, in at most 80% of its steps."""
+    from data_synth.suite import CaptureSpec, LightPlacement, build
+    from lightfit.engine import solve_from_starts
+    from lightfit.options import Thresholds
+
+    lights = (LightPlacement("directional", 30.0, 20.0, 1.0, 4.0),
+              LightPlacement("directional", 55.0, 200.0, 0.6, 4.0),
+              LightPlacement("point", 45.0, 110.0, 0.6, 4.0))
+    synth = build(CaptureSpec(name="abandon", scene="sphere", lights=lights, ks=0.3, shininess=40.0, views=1,
+                              size=64, noise=0.005, bit_depth=16, srgb=False, seed=7))
+    observations = [lf.Observation(camera, np.asarray(image, np.float32) / 65535.0)
+                    for camera, image in zip(synth.cameras, synth.images, strict=True)]
+    material = eqx.tree_at(lambda m: m.shininess, synth.material, np.float32(20.0))
+    kinds = ("directional", "directional", "point")
+    effects, free, _ = prepare(synth.mesh, material, kinds=kinds, fit_shininess=True)
+    problem, _ = lf.build_problem(synth.mesh, material, observations, effects, synth.sensor, synth.noise)
+    member = engine_input(problem, free, noise=synth.noise)
+    options = lf.FitOptions()
+    starts = jit(select_starts, static_argnames=("free", "options"))(member, free=free, options=options)
+    loop = jit(solve_from_starts, static_argnames=("free", "options", "abandon_margin"))
+    thresholds = Thresholds.of(options, problem.observed.dtype)
+    solutions = {}
+    for margin in (float("inf"), None):  # every solve to its end; the default
+        extra = {} if margin is None else {"abandon_margin": margin}
+        _, param, theta, _, steps, _, _ = loop(member, *starts, free=free, options=options,
+                                               thresholds=thresholds, **extra)
+        solutions[margin] = (param.unpack(theta)[0], int(steps))
+    (full, full_steps), (kept, kept_steps) = solutions[float("inf")], solutions[None]
+    for a, b in zip(full.lights, kept.lights, strict=True):
+        toward_a, toward_b = initial_toward(a, problem.center), initial_toward(b, problem.center)
+        assert np.degrees(np.arccos(np.clip(toward_a @ toward_b, -1.0, 1.0))) < 0.05
+        np.testing.assert_allclose(np.asarray(b.intensity), np.asarray(a.intensity), rtol=2e-3)
+    assert kept_steps <= 0.8 * full_steps, (kept_steps, full_steps)
