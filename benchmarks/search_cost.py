@@ -158,14 +158,15 @@ def budget_rows(count: int, seed: int, candidates, starts, workers: int, partial
     from benchmarks.recovery import draw_cases
 
     cases = [case for case in draw_cases(4 * count, seed) if len(case.placements) >= 2][:count]
-    done = {(row["index"], row["n_candidates"], row["n_starts"]) for row in earlier if "error" not in row}
+    kept = [row for row in earlier if "error" not in row]
+    done = {(row["index"], row["n_candidates"], row["n_starts"]) for row in kept}
     jobs = [(case, dict(n_candidates=c, n_starts=s)) for c in candidates for s in starts for case in cases
             if (case.index, c, s) not in done]
     # The heaviest scenes first, so the pool's last minutes are not one worker's long fit.
     jobs.sort(key=lambda job: -len(job[0].placements))
     context = multiprocessing.get_context("spawn")
     with context.Pool(workers, maxtasksperchild=8) as pool:
-        rows = [row for row in earlier if (row["index"], row["n_candidates"], row["n_starts"]) in done]
+        rows = list(kept)
         total = len(rows) + len(jobs)
         for row in pool.imap_unordered(_budget_case, jobs):
             rows.append(row)
@@ -226,11 +227,11 @@ def main(argv=None) -> int:
     if args.machine_note:
         machine["note"] = args.machine_note
     start = time.perf_counter()
+    if args.report_from is not None:  # the rows of an earlier run (one cut short: its partial CSV)
+        rows = read_csv(args.report_from)
+        machine = read_machine(args.report_from) | {"summarized_from": str(args.report_from)}
     if args.part == "cost":
-        if args.report_from is not None:  # the rows of an earlier run (one cut short: its partial CSV)
-            rows = read_csv(args.report_from)
-            machine = read_machine(args.report_from) | {"summarized_from": str(args.report_from)}
-        else:
+        if args.report_from is None:
             rows = cost_rows(ints(args.sizes), ints(args.lights), ints(args.candidates or "64"), args.repeats,
                              partial=output_path(args.out, "search_cost", ".csv", args.tag), machine=machine)
         stem, title = "search_cost", "Search cost versus rig size and resolution"
@@ -240,10 +241,7 @@ def main(argv=None) -> int:
         sections = [("Setup", _setup("cost")), ("Rows", markdown_table(rows, columns))]
     else:
         csv_path = output_path(args.out, "search_budget", ".csv", args.tag)
-        if args.report_from is not None:
-            rows = [row for row in read_csv(args.report_from)]
-            machine = read_machine(args.report_from) | {"summarized_from": str(args.report_from)}
-        else:
+        if args.report_from is None:
             earlier = read_csv(args.resume) if args.resume is not None else []
             if args.resume is not None:
                 machine["resumed_from"] = f"{args.resume} ({len(earlier)} fits kept)"
