@@ -28,7 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lightfit.numerics import dot, positive_part, safe_normalize, small_spd_solve
+from lightfit.numerics import (
+    dot,
+    fixed_loop,
+    positive_part,
+    safe_normalize,
+    small_spd_solve,
+    unroll_fixed_loops,
+)
 from lightfit.problem import Problem
 from lightfit.scene import AmbientLight, AreaLight, DirectionalLight, LightRig, Material, PointLight, SHLight
 from lightfit.shading import environment_basis, shade_ambient, shade_light
@@ -57,8 +64,12 @@ SEARCH_CONE_DEG = 150.0
 BASIN_DEG = 20.0
 # Coordinate-descent sweeps after the active-set removal of `nonnegative_solve`.
 _NNLS_SWEEPS = 4
-# Candidates are scored in chunks of this many (bounded memory: chunk x materials x lights images at once).
+# Candidates are scored in chunks of this many (bounded memory: chunk x materials x lights images at once);
+# on accelerators (`lightfit.numerics.unroll_fixed_loops`) in chunks of `_SCORE_CHUNK_ACCELERATOR`: each
+# chunk is a loop iteration of its own there, a few kernel launches, and the memory is plentiful (a batch of
+# 1024 64² captures holds ~2 GB of candidate images at once).
 _SCORE_CHUNK = 8
+_SCORE_CHUNK_ACCELERATOR = 32
 
 
 def masked_quantile(values: jnp.ndarray, use: jnp.ndarray, q: float) -> jnp.ndarray:
@@ -202,15 +213,15 @@ def nonnegative_solve(gram: jnp.ndarray, rhs: jnp.ndarray, signed: np.ndarray | 
     x = jnp.where(jnp.all(jnp.isfinite(x), axis=-1, keepdims=True), x, 0.0)
     system = unit + 1e-6 * eye
 
-    # The sweeps in a loop, not unrolled (the search calls this at several sites; unrolled, its
-    # n * _NNLS_SWEEPS coordinate steps were ~10% of the engine program's code).
+    # The sweeps in a `fixed_loop`: rolled on the CPU (the search calls this at several sites; unrolled, its
+    # n * _NNLS_SWEEPS coordinate steps were ~10% of the engine program's code), unrolled on a GPU.
     def sweep(_, x):  # one pass over the coordinates (n static updates)
         for i in range(n):
             step = (jnp.einsum("...j,...j->...", system[..., i, :], x) - b[..., i]) / system[..., i, i]
             x = x.at[..., i].set(x[..., i] - step if signed[i] else positive_part(x[..., i] - step))
         return x
 
-    x = jax.lax.fori_loop(0, _NNLS_SWEEPS, sweep, x)
+    x = fixed_loop(0, _NNLS_SWEEPS, sweep, x)
     return jnp.where(signed, x, positive_part(x)) / scale
 
 
@@ -374,7 +385,7 @@ def search_starts(problem: Problem, template: LightRig, materials: Material, usa
             # Whole chunks: the last is padded with copies of the last candidate, whose costs are dropped
             # (66 candidates were scored one at a time, 66 small serial iterations, when the count was not a
             # multiple of the chunk).
-            width = min(_SCORE_CHUNK, count)
+            width = min(_SCORE_CHUNK_ACCELERATOR if unroll_fixed_loops() else _SCORE_CHUNK, count)
             padded = np.minimum(np.arange(-(-count // width) * width), count - 1) + offsets[k]
             chunks = jnp.asarray(padded.reshape(-1, width), jnp.int32)
             costs.append(jax.lax.map(chunk_costs, chunks).reshape(-1, state.cost.shape[0])[:count])
@@ -439,7 +450,7 @@ def _select_distinct(s, state: _Beam, costs, cand_kind, cand_dir, cand_rung, can
     new = jax.tree_util.tree_map(lambda x: jnp.zeros((beam,) + x.shape[1:], x.dtype),
                                  (state.material, state.remaining, state.kind, state.direction, state.rung,
                                   state.images, state.cost))
-    _, _, new = jax.lax.fori_loop(0, beam, pick, (costs, jnp.zeros(costs.shape[0], jnp.int32), new))
+    _, _, new = fixed_loop(0, beam, pick, (costs, jnp.zeros(costs.shape[0], jnp.int32), new))
     return _Beam(*new)
 
 def _take(tree, index):

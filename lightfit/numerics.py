@@ -4,9 +4,15 @@ Every function here has finite values *and* finite gradients for every finite in
 shader be differentiated at grazing angles, for lights behind the surface and for shininess up to ``1e4``.
 The pattern is the "double where": the unsafe branch is fed a harmless input wherever it would be selected
 away, so that its gradient (multiplied by zero by ``where``) is never ``0 * inf = nan``.
+
+It is also the one place for `fixed_loop`, the loop over a static count used by the small iterative solves
+below and by the start search: rolled on the CPU, unrolled on accelerators.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -100,6 +106,40 @@ def dot(a: Float[ArrayLike, "... 3"], b: Float[ArrayLike, "... 3"]) -> Float[Arr
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
+# Whether `fixed_loop` unrolls: ``None`` decides by the backend (`unroll_fixed_loops`); tests set it to
+# compare the two forms of one program on one machine.
+UNROLL_FIXED_LOOPS: bool | None = None
+_Carry = TypeVar("_Carry")
+
+
+def unroll_fixed_loops() -> bool:
+    """Whether `fixed_loop` unrolls its iterations at trace time: everywhere but on the CPU.
+
+    Why: on a GPU every iteration of a rolled loop is a few kernel launches of its own (the body, the
+    counter, copies of the carry), each costing the host ~5-15 us whatever its size; the search's and the
+    small solves' loops of 3-9 iterations over tiny arrays made the 512² engine program ~1800 kernels for
+    ~3 ms of GPU work on an NVIDIA H200. Unrolled, XLA fuses across iterations and the carry is not copied:
+    the engine program took 15.5 instead of 20.1 ms at 512² on one H200, and ~4 s longer to compile
+    (`benchmarks/results/engine_gpu-h200-s20-loops.md`). On the CPU a rolled loop costs ~nothing per
+    iteration and keeps the program and its compile small (unrolled, the 64² whole fit took 44 instead of
+    11 ms there). Decided by the default backend when a program is traced (the program store keys its
+    programs on that backend too); `UNROLL_FIXED_LOOPS` overrides it."""
+    if UNROLL_FIXED_LOOPS is not None:
+        return UNROLL_FIXED_LOOPS
+    return jax.default_backend() != "cpu"
+
+
+def fixed_loop(lower: int, upper: int, body: Callable[[int, _Carry], _Carry], init: _Carry) -> _Carry:
+    """``jax.lax.fori_loop(lower, upper, body, init)`` for static Python bounds, unrolled where
+    `unroll_fixed_loops` (then ``body`` gets Python ints: its indexing is static)."""
+    if unroll_fixed_loops():
+        carry = init
+        for i in range(lower, upper):
+            carry = body(i, carry)
+        return carry
+    return jax.lax.fori_loop(lower, upper, body, init)
+
+
 def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "... n"]
                     ) -> Float[Array, "... n"]:
     """``matrix^-1 rhs`` for symmetric positive-definite ``matrix`` (small ``n``), batched over leading axes.
@@ -107,7 +147,7 @@ def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "
     Gauss-Jordan elimination without pivoting (none is needed for a positive-definite matrix) as elementwise
     array operations over the whole batch, one loop iteration per pivot: the search solves millions of 3x3-6x6
     systems, one per (candidate, partial rig, channel), and ``jnp.linalg.solve`` runs LAPACK's LU once per
-    matrix on the CPU. A loop rather than unrolled code keeps the compiled program small. A pivot that is
+    matrix on the CPU. A `fixed_loop` (rolled on the CPU: a small program). A pivot that is
     not positive (a matrix that is not positive definite within rounding) is floored at the smallest
     normal number, so the result stays finite where the matrix is zero; callers add a ridge.
     """
@@ -124,7 +164,7 @@ def small_spd_solve(matrix: Float[ArrayLike, "... n n"], rhs: Float[ArrayLike, "
         augmented = augmented - column[..., :, None] * row[..., None, :]
         return jax.lax.dynamic_update_index_in_dim(augmented, row, k, axis=-2)
 
-    return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n]
+    return fixed_loop(0, n, eliminate, augmented)[..., n]
 
 
 # Rows per block of `tall_qr_r`'s sums: each sum over rows is a sum over blocks of sums within a block, so its
@@ -176,7 +216,7 @@ def householder_r(matrix: Float[ArrayLike, "N p"]) -> Float[Array, "p p"]:
         scale = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
         return a - (scale * v)[:, None] * row_sum(v[:, None] * a)[None, :]
 
-    return jnp.triu(jax.lax.fori_loop(0, p, reflect, matrix)[:p])
+    return jnp.triu(fixed_loop(0, p, reflect, matrix)[:p])
 
 
 _INV_SQRT_2PI = 0.3989422804014327

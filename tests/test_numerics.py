@@ -230,3 +230,15 @@ def test_householder_r_matches_lapack(x64, rows, cols):
     # the CPU path (LAPACK) is the same triangle up to the rows' signs
     lapack = np.asarray(jit(numerics.tall_qr_r)(jnp.asarray(a)))
     np.testing.assert_allclose(lapack.T @ lapack, a.T @ a, atol=1e-12 * expected[0] ** 2)
+
+
+def test_householder_r_unrolled_is_the_rolled_triangle(monkeypatch):
+    """`numerics.householder_r` unrolled (its form on accelerators, `numerics.fixed_loop`) gives the rolled
+    loop's triangle on this machine, to float32 rounding."""
+    a = jnp.asarray(np.random.default_rng(4).normal(size=(700, 6)) * np.logspace(0, -2, 6), jnp.float32)
+    triangles = []
+    for unrolled in (False, True):
+        monkeypatch.setattr(numerics, "UNROLL_FIXED_LOOPS", unrolled)
+        triangles.append(np.asarray(jax.jit(lambda m: numerics.householder_r(m))(a)))
+    largest = float(np.abs(triangles[0]).max())
+    np.testing.assert_allclose(triangles[1], triangles[0], rtol=1e-5, atol=1e-6 * largest)

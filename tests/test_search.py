@@ -388,3 +388,30 @@ def test_giving_up_on_hopeless_solves_keeps_the_solution_and_saves_steps():
         assert np.degrees(np.arccos(np.clip(toward_a @ toward_b, -1.0, 1.0))) < 0.05
         np.testing.assert_allclose(np.asarray(b.intensity), np.asarray(a.intensity), rtol=2e-3)
     assert kept_steps <= 0.8 * full_steps, (kept_steps, full_steps)
+
+
+def test_the_search_unrolled_for_accelerators_scores_and_picks_as_on_the_cpu(dealt_wrong, monkeypatch):
+    """`lightfit.numerics.fixed_loop` unrolls the search's small loops (the non-negative solves' elimination
+    and sweeps, the beam's picks) and scores candidates in wider chunks on accelerators; rolled on the CPU.
+    Both forms, traced on this machine, select the same starts of the directional + point rig: the same
+    kinds and directions, closed-form costs equal to float32 rounding. (Each form is traced afresh:
+    `jax.clear_caches`.)"""
+    from lightfit import numerics
+
+    problem, free, _, noise, _, _ = dealt_wrong
+    options = lf.FitOptions().for_engine()
+    member = engine_input(problem, free, noise=noise)
+    picked = {}
+    for unrolled in (False, True):
+        monkeypatch.setattr(numerics, "UNROLL_FIXED_LOOPS", unrolled)
+        jax.clear_caches()
+        rigs, _, costs = jax.jit(lambda m: select_starts(m, free, options))(member)
+        picked[unrolled] = (np.stack([np.asarray(light.direction if hasattr(light, "direction")
+                                                 else light.position) for light in rigs.lights], 1),
+                            np.asarray(costs))
+    jax.clear_caches()
+    (rolled_lights, rolled_costs), (unrolled_lights, unrolled_costs) = picked[False], picked[True]
+    finite = np.isfinite(rolled_costs)
+    assert finite.sum() >= 2 and np.array_equal(finite, np.isfinite(unrolled_costs))
+    np.testing.assert_allclose(unrolled_costs[finite], rolled_costs[finite], rtol=1e-4)
+    np.testing.assert_allclose(unrolled_lights[finite], rolled_lights[finite], atol=1e-5)
