@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import os
 import platform
 import tempfile
@@ -155,18 +156,29 @@ def main():
     started = time.perf_counter()
     result = fit_capture_per_image(capture, options=options, pixel_stride=args.stride)
     steady_s = time.perf_counter() - started
-    load_after = load_average()
     assert np.allclose(first.directions, result.directions)
+    # the same fit with a diffuse albedo per pixel (for textured objects), beside it
+    textured_options = dataclasses.replace(options, albedo="per_pixel")
+    started = time.perf_counter()
+    fit_capture_per_image(capture, options=textured_options, pixel_stride=args.stride)
+    textured_first_s = time.perf_counter() - started
+    started = time.perf_counter()
+    textured = fit_capture_per_image(capture, options=textured_options, pixel_stride=args.stride)
+    textured_s = time.perf_counter() - started
+    load_after = load_average()
 
     rows = []
     fit_dir_err = angle_deg(result.directions, true_dir)
     fit_int_err = intensity_errors(result.intensities, true_int)
+    textured_dir_err = angle_deg(textured.directions, true_dir)
+    textured_int_err = intensity_errors(textured.intensities, true_int)
     base_dir_err = angle_deg(base_dir, true_dir)
     base_int_err = intensity_errors(base_int, true_int)
     floor_int_err = intensity_errors(intensities_at_directions(capture, true_dir), true_int)
     for k in range(len(capture.views)):
         rows.append(dict(image=k, name=read_names(args.data)[k], fit_dir_deg=fit_dir_err[k],
                          fit_dir_std_deg=result.direction_std_deg[k], fit_int_rel=fit_int_err[k],
+                         per_pixel_dir_deg=textured_dir_err[k], per_pixel_int_rel=textured_int_err[k],
                          base_dir_deg=base_dir_err[k], base_int_rel=base_int_err[k]))
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "real_diligent_cpu.csv", "w", newline="") as handle:
@@ -176,6 +188,9 @@ def main():
             writer.writerow({k: (f"{v:.5f}" if isinstance(v, float) else v) for k, v in row.items()})
     figures = {"lightfit (Blinn-Phong, Huber)": (fit_dir_err, fit_int_err, result.directions,
                                                  pooled_channel_errors(result.intensities, true_int)),
+               "the same, per-pixel albedo (`albedo=\"per_pixel\"`)": (
+                   textured_dir_err, textured_int_err, textured.directions,
+                   pooled_channel_errors(textured.intensities, true_int)),
                "plain Lambertian LS baseline": (base_dir_err, base_int_err, base_dir,
                                                 pooled_channel_errors(base_int, true_int))}
     pixels = result.ndata // (3 * len(capture.views))
@@ -189,8 +204,10 @@ def main():
         f"Fit: first call {first_s:.1f} s (compilation included: tracing {first_compile['trace']:.1f} s, "
         f"lowering {first_compile['lower']:.1f} s, XLA compilation {first_compile['compile']:.1f} s of "
         f"{first_compile['programs']} programs), steady state {steady_s:.1f} s ({result.steps} LM steps over "
-        f"{options.irls_rounds} IRLS rounds, converged: {result.converged}); baseline {base_s:.2f} s; import "
-        f"+ read {read_s:.1f} s.",
+        f"{options.irls_rounds} IRLS rounds, converged: {result.converged}); with a per-pixel albedo "
+        f"({textured.albedo_parameters} more parameters) first call {textured_first_s:.1f} s, steady "
+        f"{textured_s:.1f} s ({textured.steps} steps, converged: {textured.converged}); baseline "
+        f"{base_s:.2f} s; import + read {read_s:.1f} s.",
         f"Options: Huber scale {options.robust_scale} sigma, per-image/channel scale "
         f"(robust_scope={options.robust_scope!r}), rtol {options.rtol:g} (rounds before the last "
         f"{options.reweight_rtol:g}).",
@@ -226,7 +243,14 @@ def main():
               "not come from the directions but from how these shading models meet the photos and from "
               "the dataset's own intensity calibration (a check on these images: a Minnaert fall-off "
               "exponent 1-1.2 instead of Lambert's 1, or keeping n . l > 0.2 only, moved it by less than "
-              "0.1 points)."]
+              "0.1 points).",
+              "",
+              "Per-pixel albedo: the ball's albedo is uniform, so this row measures what the extra freedom "
+              "costs where it is not needed. It is worse, not better: a per-pixel albedo absorbs, pixel by "
+              "pixel, the shading misfit (gloss that is not Blinn-Phong, the normal map against the light "
+              "frame) that a uniform albedo lets pin the directions. The option is for textured objects "
+              "(`tests/test_real.py`: a painted sphere is recovered to within its standard errors, which "
+              "the uniform model cannot explain)."]
     (args.out / "real_diligent_cpu.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))  # noqa: T201
 

@@ -38,6 +38,20 @@ the photo's brightness). The rounds before the last are solved to ``reweight_rto
 set the next weights), the last to ``rtol``. That is what makes attached-shadow terminators, unmodelled gloss
 and inter-reflections outliers rather than bias; nothing here is tuned to one object.
 
+**Per-pixel albedo** (``PerImageOptions(albedo="per_pixel")``, ``lightfit fit --albedo per-pixel``): a
+textured object's diffuse albedo is a multiplier ``rho_pc = exp(alpha_pc)`` per pixel and channel on the
+G-buffer's, shared by the images, fitted with the lights: ``3 P`` more parameters, each touching one pixel's
+residuals in every image, so the normal equations gain a diagonal block; every LM step eliminates it (its
+Schur complement is a dense ``(5 K + S)`` system: the albedo couples all images) and back-substitutes the
+albedo. A pixel lit (``N.L > 0.1``) in fewer than ``min_lit_images`` usable images is left out
+(`albedo_support`): its albedo would absorb what it tells about the lights. Gauge: only albedo x intensity
+is identifiable; after each IRLS round the albedo's geometric mean is moved into the intensities (and
+``ks``), per channel without a specular lobe, over the channels with one (the lobe, not multiplied by the
+albedo, fixes the channels' ratio). The covariance is the lights' and material's block of the full sandwich
+with the albedo a nuisance. On a uniform object this costs precision and, where the model misfits (the
+DiLiGenT ball), accuracy: the per-pixel freedom absorbs shading errors that pin the directions with a
+uniform albedo (`benchmarks/results/real_diligent_cpu.md`); it is for textured objects.
+
 **Statistics.** ``chi2`` is the sum of the plain whitened squared residuals (no robust weights). The
 covariance is the sandwich estimate ``H^-1 M H^-1`` with ``H = J^T W J`` (``W`` the robust weights) and
 ``M = sum_i w_i^2 r_i^2 J_i^T J_i`` (the scores' outer products, heteroscedasticity-consistent), which is
@@ -62,6 +76,7 @@ from lightfit.scene import DirectionalLight, InvalidSceneError, Material
 from lightfit.shading import shade_light
 
 ROBUST_LOSSES = (None, "huber")
+ALBEDO_MODELS = ("uniform", "per_pixel")
 # Largest LM step per parameter: tangent angles (rad) and log intensities.
 _STEP_BOUND = np.array([0.2, 0.2, 1.0, 1.0, 1.0])  # NumPy: nothing runs on the device at import
 
@@ -81,6 +96,10 @@ class PerImageOptions:
         robust_scope: without a noise model, ``"image"`` (default) estimates the residual scale per image and
             color channel (it both sets the Huber transition and whitens that image's channel), ``"all"``
             one scale for every residual. (With a noise model the residuals are already whitened: scale 1.)
+        albedo: ``"uniform"`` (default: the G-buffer's albedo times ``kd``) or ``"per_pixel"``: a diffuse
+            albedo multiplier per pixel and channel, shared by the images and fitted with the lights
+            (module docstring, **Per-pixel albedo**), at the pixels lit in at least ``min_lit_images``
+            usable images (`albedo_support`; the other pixels are left out of that fit).
     """
 
     robust: str | None = "huber"
@@ -90,6 +109,8 @@ class PerImageOptions:
     rtol: float = 1e-5
     reweight_rtol: float = 1e-3
     robust_scope: str = "image"
+    albedo: str = "uniform"
+    min_lit_images: int = 4
 
     def __post_init__(self):
         if self.robust not in ROBUST_LOSSES:
@@ -100,6 +121,11 @@ class PerImageOptions:
                                     f"{self.robust_scope!r}")
         if self.irls_rounds < 1 or self.max_steps < 1 or not self.robust_scale > 0:
             raise InvalidSceneError("per-image fit: irls_rounds, max_steps >= 1 and robust_scale > 0 needed")
+        if self.albedo not in ALBEDO_MODELS:
+            raise InvalidSceneError(f"per-image fit: albedo must be one of {ALBEDO_MODELS}, "
+                                    f"got {self.albedo!r}")
+        if self.min_lit_images < 2:
+            raise InvalidSceneError("per-image fit: min_lit_images >= 2 needed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +148,9 @@ class PerImageResult:
         held: what is held, in words.
         noise_known: the weights whiten by a calibrated noise model; robust: the loss (``None``, ``"huber"``);
         specular: a specular lobe was fitted; history: the robust cost after each LM step, every round.
+        albedo: with ``albedo="per_pixel"``, the ``(P, 3)`` diffuse albedo multiplier of each pixel (geometric
+            mean 1 over the pixels it is fitted at; 1 at pixels left out); else ``None``. albedo_parameters:
+            how many it fitted (3 per pixel of its support; they count against the degrees of freedom).
     """
 
     directions: np.ndarray
@@ -145,6 +174,8 @@ class PerImageResult:
     robust: str | None = None
     specular: bool = False
     history: np.ndarray | None = None
+    albedo: np.ndarray | None = None
+    albedo_parameters: int = 0
 
 
 def _tangent_basis(direction):
@@ -192,12 +223,17 @@ def _all_residuals(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effe
                                                                     observed, weights)
 
 
-def _linearize(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effects):
-    """Residuals ``(K, P, 3)`` and Jacobians ``(K, P, 3, 5)``, ``(K, P, 3, S)`` at ``theta, phi``.
+def _linearize(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effects, diffuse: bool = False):
+    """Residuals ``(K, P, 3)`` and Jacobians ``(K, P, 3, 5)``, ``(K, P, 3, S)`` at ``theta, phi``; with
+    ``diffuse``, also the whitened diffuse part of the model ``(K, P, 3)`` (the Jacobian column of a pixel's
+    log albedo), else ``None``.
 
     The intensity columns are analytic (the image is ``E_c * S_c``: ``d r_c / d log E_c = w E_c S_c``);
     only the two tilts and the ``S`` material log-scales are forward-mode tangents through the shader (``2 +
     S`` of them instead of ``5 + S``)."""
+    matte = Material(ka=anchor.material.ka, kd=anchor.material.kd, ks=jnp.zeros_like(anchor.material.ks),
+                     shininess=anchor.material.shininess)
+
     def one(t, d, e, y, w):
         shading, tangent = jax.linearize(
             lambda a, p: _unit_shading(a, p, d, anchor.material, gbuffer, effects), t[:2], phi)
@@ -207,9 +243,43 @@ def _linearize(theta, phi, anchor: _Anchor, observed, weights, gbuffer, effects)
         model = scale * shading
         eye3 = jnp.eye(3, dtype=shading.dtype)
         jt = jnp.concatenate([scale[..., None] * tangents[..., :2], model[..., None] * eye3], axis=-1)
-        return model - w * y, jt, scale[..., None] * tangents[..., 2:]
+        matte_model = scale * _unit_shading(t[:2], phi, d, matte, gbuffer, effects) if diffuse else None
+        return model - w * y, jt, scale[..., None] * tangents[..., 2:], matte_model
 
     return jax.vmap(one)(theta, anchor.direction, anchor.intensity, observed, weights)
+
+
+def _albedo_blocks(r, jt, jp, diffuse_model, weight, support):
+    """The per-pixel log-albedo's part of the weighted normal equations (module docstring, **Per-pixel
+    albedo**), for the weights ``weight (K, P, 3)``: ``d (G,)`` its diagonal block, ``U (G, 5 K + S)`` its
+    coupling to the lights and material (columns as `_block_dense`), ``g (G,)`` its gradient, one row per
+    pixel and channel ``G = 3 P``; rows off the ``support (P,)`` are zero (``d`` 1: held)."""
+    K, P = r.shape[0], r.shape[1]
+    on = support[None, :, None].astype(r.dtype)
+    wa = weight * diffuse_model * on  # (K, P, 3)
+    d = jnp.sum(wa * diffuse_model, axis=0).reshape(-1)
+    g = jnp.sum(wa * r, axis=0).reshape(-1)
+    u_lights = jnp.moveaxis(wa[..., None] * jt, 0, 2).reshape(3 * P, 5 * K)  # (P, 3, K, 5) -> (G, 5K)
+    u_material = jnp.sum(wa[..., None] * jp, axis=0).reshape(3 * P, jp.shape[-1])
+    held = jnp.repeat(~support, 3)
+    return jnp.where(held, 1.0, d), jnp.concatenate([u_lights, u_material], axis=1), g
+
+
+def _damped_step_with_albedo(A, B, C, g_t, g_p, lam, d, U, g_a):
+    """LM step of the lights, material and per-pixel log-albedo: the albedo's diagonal block eliminated
+    (Schur complement, dense ``(5 K + S)`` system: the albedo couples every image); Marquardt damping."""
+    K = A.shape[0]
+    H = _block_dense(A, B, C)
+    n = H.shape[0]
+    eye = jnp.eye(n, dtype=H.dtype)
+    Hd = H + lam * (H * eye) + 1e-12 * eye
+    dd = d * (1.0 + lam) + 1e-30
+    scaled = U / dd[:, None]
+    schur = Hd - U.T @ scaled
+    g = jnp.concatenate([g_t.reshape(-1), g_p])
+    step = jnp.linalg.solve(schur, -(g - scaled.T @ g_a))
+    d_alpha = -(g_a + U @ step) / dd
+    return step[:5 * K].reshape(K, 5), step[5 * K:], d_alpha
 
 
 def _normal_equations(r, jt, jp, robust_w):
@@ -269,6 +339,9 @@ class _State(eqx.Module):
     bread: tuple  # blocks A, B, C of J^T W J at the current point
     meat: tuple  # blocks of sum (w_i r_i)^2 J_i^T J_i
     history: jnp.ndarray  # (rounds, max_steps + 1) robust cost per step, NaN where unused
+    alpha: jnp.ndarray  # (P, 3) log albedo multiplier per pixel and channel ((0, 3) with a uniform albedo)
+    albedo_bread: tuple  # `_albedo_blocks` of J^T W J at the current point (empty with a uniform albedo)
+    albedo_meat: tuple  # the same of sum (w_i r_i)^2 J_i^T J_i
 
 
 def _robust_weights(r, valid, options: PerImageOptions, noise_known: bool):
@@ -308,25 +381,48 @@ def _program(anchor: _Anchor, observed, weights, valid, gbuffer: GBuffer, effect
              options: PerImageOptions, noise_known: bool):
     """The whole fit as one compiled program with one loop (module docstring, **One program**): every IRLS
     round's LM solve, then one assessment pass at the solution. Returns ``(anchor, chi2, covariance (5 K + S,
-    5 K + S), sigma, steps, converged, history (rounds, max_steps + 1))``."""
-    K = observed.shape[0]
+    5 K + S), sigma, steps, converged, history (rounds, max_steps + 1), albedo (P, 3) or (0, 3), support
+    (P,))``: with ``options.albedo == "per_pixel"`` the per-pixel albedo multiplier and the pixels it is
+    fitted at."""
+    K, P = observed.shape[0], observed.shape[1]
     S = 2 if effects.specular else 0
     dtype = observed.dtype
     rounds = options.irls_rounds if options.robust is not None else 1
     bound = jnp.asarray(_STEP_BOUND, dtype)
+    per_pixel = options.albedo == "per_pixel"
+    base_albedo = gbuffer.surface.albedo
+    # per-pixel albedo: fitted at every pixel with a usable value (`albedo_support`: the others are left out)
+    support = jnp.any(valid, axis=(0, 2)) if per_pixel else jnp.zeros(P, bool)
+
+    def with_albedo(alpha):
+        if not per_pixel:
+            return gbuffer
+        return eqx.tree_at(lambda g: g.surface.albedo, gbuffer, base_albedo * jnp.exp(alpha))
 
     def body(s: _State) -> _State:
         # the Jacobian at the current point; in the assessment pass (round == rounds) only its blocks count
-        r, jt, jp = _linearize(s.theta, s.phi, s.anchor, observed, weights, gbuffer, effects)
+        current = with_albedo(s.alpha)
+        r, jt, jp, diffuse = _linearize(s.theta, s.phi, s.anchor, observed, weights, current, effects,
+                                        diffuse=per_pixel)
         bread = _normal_equations(r, jt, jp, s.robust_w)
         meat = _normal_equations(r, jt, jp, (s.robust_w * r) ** 2)
         cost = jnp.sum(s.robust_w * r * r)
         A, B, C, g_t, g_p = bread
-        d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, s.lam)
-        # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks or n): far starts stay in range
+        if per_pixel:
+            albedo_bread = _albedo_blocks(r, jt, jp, diffuse, s.robust_w, support)
+            albedo_meat = _albedo_blocks(r, jt, jp, diffuse, (s.robust_w * r) ** 2, support)
+            d_theta, d_phi, d_alpha = _damped_step_with_albedo(A, B, C, g_t, g_p, s.lam, *albedo_bread)
+            new_alpha = s.alpha + jnp.clip(d_alpha.reshape(P, 3), -1.0, 1.0)
+        else:
+            albedo_bread, albedo_meat = s.albedo_bread, s.albedo_meat
+            d_theta, d_phi = _damped_step(A, B, C, g_t, g_p, s.lam)
+            new_alpha = s.alpha
+        # a bounded step (0.2 rad of tilt, a factor e of an intensity, ks, n or an albedo): far starts stay
+        # in range
         new_theta = s.theta + jnp.clip(d_theta, -bound, bound)
         new_phi = s.phi + jnp.clip(d_phi, -1.0, 1.0)
-        new_r = _all_residuals(new_theta, new_phi, s.anchor, observed, weights, gbuffer, effects)
+        new_r = _all_residuals(new_theta, new_phi, s.anchor, observed, weights, with_albedo(new_alpha),
+                               effects)
         new_cost = jnp.sum(s.robust_w * new_r * new_r)
         solving = s.round < rounds
         better = solving & jnp.isfinite(new_cost) & (new_cost < cost)
@@ -344,14 +440,18 @@ def _program(anchor: _Anchor, observed, weights, valid, gbuffer: GBuffer, effect
                        phi=jnp.where(better, new_phi, s.phi), lam=lam, round=s.round, step=step,
                        steps=s.steps + solving.astype(s.steps.dtype), converged=s.converged,
                        robust_w=s.robust_w, sigma=s.sigma, r=jnp.where(better, new_r, r), bread=bread,
-                       meat=meat, history=history)
+                       meat=meat, history=history, alpha=jnp.where(better, new_alpha, s.alpha),
+                       albedo_bread=albedo_bread, albedo_meat=albedo_meat)
         finished = solving & (tolerance | (step >= options.max_steps) | (lam > 1e10))
 
         def next_round(m: _State) -> _State:
             # re-anchor at the solution (theta = 0 there) and re-weight from its residuals
             robust_w, sigma = _robust_weights(m.r, valid, options, noise_known)
+            anchor, alpha = _advanced(m.anchor, m.theta, m.phi, effects), m.alpha
+            if per_pixel:
+                anchor, alpha = _albedo_gauge(anchor, alpha, support, effects)
             return dataclasses.replace(
-                m, anchor=_advanced(m.anchor, m.theta, m.phi, effects), theta=jnp.zeros_like(m.theta),
+                m, anchor=anchor, theta=jnp.zeros_like(m.theta), alpha=alpha,
                 phi=jnp.zeros_like(m.phi), lam=jnp.asarray(1e-3, dtype), round=m.round + 1,
                 step=jnp.zeros_like(m.step), converged=m.converged & tolerance & (lam <= 1e10),
                 robust_w=robust_w, sigma=sigma)
@@ -363,18 +463,66 @@ def _program(anchor: _Anchor, observed, weights, valid, gbuffer: GBuffer, effect
     K5 = (K, 5)
     zero_blocks = (jnp.zeros((K, 5, 5), dtype), jnp.zeros((K, 5, S), dtype), jnp.zeros((S, S), dtype),
                    jnp.zeros(K5, dtype), jnp.zeros(S, dtype))
+    G = 3 * P if per_pixel else 0
+    zero_albedo = (jnp.ones(G, dtype), jnp.zeros((G, 5 * K + S), dtype), jnp.zeros(G, dtype))
     state = _State(anchor=anchor, theta=jnp.zeros(K5, dtype), phi=jnp.zeros(S, dtype),
                    lam=jnp.asarray(1e-3, dtype), round=jnp.array(0), step=jnp.array(0), steps=jnp.array(0),
                    converged=jnp.array(True), robust_w=valid.astype(dtype), sigma=jnp.asarray(1.0, dtype),
                    r=jnp.zeros_like(observed), bread=zero_blocks, meat=zero_blocks,
-                   history=jnp.full((rounds, options.max_steps + 1), jnp.nan, dtype))
+                   history=jnp.full((rounds, options.max_steps + 1), jnp.nan, dtype),
+                   alpha=jnp.zeros((P if per_pixel else 0, 3), dtype), albedo_bread=zero_albedo,
+                   albedo_meat=zero_albedo)
     s = jax.lax.while_loop(lambda s: s.round <= rounds, body, state)
     A, B, C, _, _ = s.bread
     Am, Bm, Cm, _, _ = s.meat
-    bread_inv = jnp.linalg.pinv(_block_dense(A, B, C), rtol=1e-10)
-    covariance = bread_inv @ _block_dense(Am, Bm, Cm) @ bread_inv
+    bread, meat = _block_dense(A, B, C), _block_dense(Am, Bm, Cm)
+    if per_pixel:
+        # the lights' and material's block of the sandwich H^-1 M H^-1 with the albedo a nuisance:
+        # H^-1's rows for them are S^-1 [I, -U^T D^-1] (S the Schur complement of the albedo's block D)
+        d, U, _ = s.albedo_bread
+        dm, Um, _ = s.albedo_meat
+        held = jnp.repeat(~support, 3)
+        dm = jnp.where(held, 0.0, dm)
+        V = U / d[:, None]  # D^-1 U
+        bread = bread - U.T @ V
+        meat = meat - Um.T @ V - V.T @ Um + V.T @ (dm[:, None] * V)
+    bread_inv = jnp.linalg.pinv(bread, rtol=1e-10)
+    covariance = bread_inv @ meat @ bread_inv
     chi2 = jnp.sum(jnp.where(valid, s.r * s.r, 0.0))
-    return s.anchor, chi2, covariance, s.sigma, s.steps, s.converged, s.history
+    albedo = jnp.exp(s.alpha)
+    return s.anchor, chi2, covariance, s.sigma, s.steps, s.converged, s.history, albedo, support
+
+
+# A pixel counts as lit in an image (for the per-pixel albedo's support) where N.L exceeds this.
+_LIT_COSINE = 0.1
+
+
+def albedo_support(normals: np.ndarray, directions: np.ndarray, usable: np.ndarray,
+                   min_lit: int) -> np.ndarray:
+    """The pixels ``(P,)`` whose albedo the photos determine: lit (``N.L`` above `_LIT_COSINE`) in at least
+    ``min_lit`` images where they are usable. ``normals (P, 3)``, ``directions (K, 3)`` (the lights' starts),
+    ``usable (K, P)``. A pixel lit in fewer images would spend as many parameters as it has useful
+    residuals and tell nothing about the lights: the per-pixel fit leaves it out."""
+    lit = usable & (np.asarray(directions) @ np.asarray(normals).T > _LIT_COSINE)
+    return lit.sum(axis=0) >= min_lit
+
+
+def _albedo_gauge(anchor: _Anchor, alpha, support, effects: Effects):
+    """The per-pixel log albedo ``alpha (P, 3)`` with its mean over ``support`` moved into the intensities
+    (module docstring, **Per-pixel albedo**: the gauge), the model unchanged: with a specular lobe one mean
+    over the channels (the lobe's color is ``ks``'s, so ``E`` scales it too: ``ks`` takes the inverse),
+    else one per channel."""
+    on = support[:, None].astype(alpha.dtype)
+    count = jnp.maximum(jnp.sum(on), 1.0)
+    mean = jnp.sum(alpha * on, axis=0) / count  # (3,)
+    if effects.specular:
+        mean = jnp.full(3, jnp.mean(mean), alpha.dtype)
+    material = anchor.material
+    if effects.specular:
+        material = Material(ka=material.ka, kd=material.kd, ks=material.ks * jnp.exp(-mean[0]),
+                            shininess=material.shininess)
+    return (_Anchor(anchor.direction, anchor.intensity * jnp.exp(mean), material),
+            jnp.where(support[:, None], alpha - mean, 0.0))
 
 
 def initial_lights(normals: np.ndarray, observed: np.ndarray, valid: np.ndarray
@@ -428,10 +576,16 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
         initial = initial_lights(np.asarray(gbuffer.surface.normal), np.asarray(observed),
                                  np.asarray(valid.all(axis=-1)))
     dtype = observed.dtype
+    if options.albedo == "per_pixel":
+        supported = albedo_support(np.asarray(gbuffer.surface.normal), initial[0],
+                                   np.asarray(valid.all(axis=-1)), options.min_lit_images)
+        valid = valid & jnp.asarray(supported)[None, :, None]
+        weights = jnp.where(valid, weights, 0.0)
     anchor = _Anchor(jnp.asarray(initial[0], dtype), jnp.asarray(initial[1], dtype),
                      jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), material))
-    anchor, chi2, covariance, sigma, steps, converged, history = _program(
+    anchor, chi2, covariance, sigma, steps, converged, history, albedo, support = _program(
         anchor, observed, weights, valid, gbuffer, effects, options, bool(noise_known))
+    albedo = np.asarray(albedo, np.float64) if options.albedo == "per_pixel" else None
     covariance = np.asarray(covariance, np.float64)
     K = observed.shape[0]
     local = np.diagonal(covariance)[:5 * K].reshape(K, 5)
@@ -449,6 +603,13 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
             "identifiable; the fitted intensities carry one unknown global scale per channel)",)
     if not effects.specular:
         held += ("material.ks, shininess: no specular term traced",)
+    if albedo is not None:
+        fitted = int(np.count_nonzero(np.asarray(support)))
+        gauge = "over the channels together (the specular lobe fixes their ratio)" if effects.specular \
+            else "per channel"
+        held = (f"albedo: a diffuse multiplier per pixel and channel, fitted with the lights at the {fitted} "
+                f"of {pixels} pixels lit in >= {options.min_lit_images} images (the others left out); its "
+                f"geometric mean is 1 {gauge}; the covariance treats it as a nuisance",) + held
     history = np.asarray(history, np.float64).reshape(-1)
     return PerImageResult(
         directions=np.asarray(anchor.direction, np.float64), intensities=intensities,
@@ -458,7 +619,8 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
         covariance=covariance, chi2=float(chi2), ndata=int(np.count_nonzero(np.asarray(valid))),
         sigma=float(sigma), steps=int(steps), converged=bool(converged), time_s=time.perf_counter() - start,
         held=held, noise_known=bool(noise_known), robust=options.robust, specular=bool(effects.specular),
-        history=history[np.isfinite(history)])
+        history=history[np.isfinite(history)], albedo=albedo,
+        albedo_parameters=3 * int(np.count_nonzero(np.asarray(support))))
 
 
 def capture_per_image_inputs(capture, *, pixel_stride: int = 1, edge_band: int = 1):
@@ -552,7 +714,7 @@ def per_image_fit_result(result: PerImageResult, view_names, *, precision: str =
     std = np.asarray(std, np.float64)
     constrained = np.isfinite(std) & (np.diagonal(result.covariance) > 0)
     nvarys = len(names)
-    nfree = max(result.ndata - nvarys, 1)
+    nfree = max(result.ndata - nvarys - result.albedo_parameters, 1)
     reduced = result.chi2 / nfree
     options = FitOptions(accept_chi2=accept_chi2)
     limit = float(options.reduced_chi2_limit(nfree))

@@ -97,6 +97,23 @@ def test_fit_runs_the_per_image_solver_and_recovers_the_lights(capture_dir, tmp_
     assert "one directional light per image" in report and "converged" in printed
 
 
+
+def test_per_pixel_albedo_from_the_command_line(capture_dir, tmp_path):
+    """``--albedo per-pixel``: the per-image solver fits a diffuse albedo per pixel with the lights (here on
+    a uniform sphere: the same lights within their, larger, errors); the result says so, and its reduced
+    chi-square counts the albedo's parameters (near 1, not 1 - 3/15)."""
+    out = tmp_path / "out"
+    assert cli.main(["fit", str(capture_dir), "--out", str(out), "--robust", "none", "--albedo", "per-pixel",
+                     "--no-plots"]) == 0
+    data = json.loads((out / capture_dir.name / "result.json").read_text())
+    assert data["success"] and data["options"]["albedo"] == "per_pixel"
+    directions = np.array([light["direction"] for light in data["lights"]])
+    sigma = np.array([light["direction_std_deg"] for light in data["lights"]])
+    error = np.degrees(np.arccos(np.clip(np.sum(directions * DIRECTIONS, axis=1), -1, 1)))
+    assert np.all(error < 4.0 * sigma), (error, sigma)
+    assert 0.9 < data["statistics"]["reduced_chi2"] < 1.1
+    assert any("albedo: a diffuse multiplier per pixel" in words for words in data["held"])
+
 def test_inadequate_per_image_fit_exits_1(capture_dir, tmp_path, capsys):
     # the same photos with a noise model 10x too optimistic: the fit converges, the chi-square refutes it
     folder = tmp_path / "tight"

@@ -213,6 +213,56 @@ def test_per_image_lights_with_shared_material_recovered_within_standard_errors(
     assert 0.9 < robust.chi2 / (robust.ndata - robust.covariance.shape[0]) < 1.1
 
 
+
+def test_per_pixel_albedo_recovers_the_lights_of_a_textured_object():
+    """A normal-map sphere with a painted diffuse albedo (+-30%, different per channel) that the G-buffer
+    does not know, under 16 lights with a Blinn-Phong lobe, known noise: ``albedo="per_pixel"`` recovers
+    every direction within 4 standard errors, the intensities to 1% after one scale per channel, the albedo
+    map to 2% (its gauge: one geometric mean over the channels, whose ratios the white lobe fixes), and a
+    reduced chi-square near 1 with the albedo's parameters counted; the uniform model cannot explain the
+    texture (reduced chi-square > 3)."""
+    camera = ortho_camera(48)
+    normals, mask = sphere_normal_map(camera)
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(16, 3)) * [0.45, 0.45, 0.3] + [0, 0, 1.0]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    intensities = rng.uniform(0.5, 1.0, (16, 3))
+    v, u = np.mgrid[0:48, 0:48] / 48.0
+    paint = 1.0 + 0.3 * np.stack([np.sin(7 * u) * np.cos(5 * v), np.cos(6 * u + 1), np.sin(4 * v + 2 * u)],
+                                 axis=-1)
+    effects = lf.Effects(light_kinds=("directional",), ambient=False, specular=True, specular_model="blinn")
+    truth_material = lf.Material(ka=0.0, kd=0.6, ks=0.2, shininess=40.0)
+    lights = [lf.DirectionalLight(d, e) for d, e in zip(directions, intensities, strict=True)]
+    diffuse, full = render_normal_map(camera, normals, mask, lights, lf.Material(ka=0.0, kd=0.6, ks=0.0),
+                                      effects)
+    total, _ = render_normal_map(camera, normals, mask, lights, truth_material, effects)
+    images = [d * paint + (t - d) for d, t in zip(diffuse, total, strict=True)]
+    gbuffer, index = full.compact()
+    sigma = 0.003
+    clean = np.stack([image.reshape(-1, 3)[index] for image in images])
+    observed = clean + rng.normal(0.0, sigma, clean.shape)
+    weights = np.full_like(observed, 1.0 / sigma)
+    start = lf.Material(ka=0.0, kd=0.6, ks=0.1, shininess=10.0)
+    results = {albedo: fit_per_image_lights(gbuffer, observed, weights, start, effects, noise_known=True,
+                                            options=PerImageOptions(robust=None, albedo=albedo))
+               for albedo in ("uniform", "per_pixel")}
+    fitted = results["per_pixel"]
+    assert fitted.converged
+    error = np.degrees(np.arccos(np.clip(np.sum(fitted.directions * directions, axis=1), -1, 1)))
+    assert np.all(error < 4.0 * fitted.direction_std_deg), (error, fitted.direction_std_deg)
+    scale = np.sum(fitted.intensities * intensities, 0) / np.sum(fitted.intensities ** 2, 0)
+    assert np.max(np.abs(scale * fitted.intensities / intensities - 1.0)) < 0.01
+    true_map = paint.reshape(-1, 3)[index]
+    true_map = true_map / np.exp(np.mean(np.log(true_map)))  # one gauge: the white lobe fixes the colors
+    assert fitted.albedo.shape == true_map.shape
+    assert np.median(np.abs(fitted.albedo / true_map - 1.0)) < 0.02
+    dof = fitted.ndata - fitted.covariance.shape[0] - fitted.albedo_parameters
+    assert 0.85 < fitted.chi2 / dof < 1.1, fitted.chi2 / dof
+    uniform = results["uniform"]
+    assert uniform.albedo is None
+    assert uniform.chi2 / (uniform.ndata - uniform.covariance.shape[0]) > 3.0
+    assert any("albedo: a diffuse multiplier per pixel" in words for words in fitted.held)
+
 def test_robust_chi2_is_plain_and_covariance_is_a_sandwich(icosphere):
     mesh = icosphere(subdivisions=3)
     camera = lf.Camera.look_at((0, 0, 3), width=48, height=48, fov_y_degrees=45)

@@ -106,6 +106,10 @@ def add_solver_options(parser: argparse.ArgumentParser) -> None:
                        help="fit a random fraction of the usable pixels (default 1; with rig.per_image every "
                             "round(1/F)-th pixel)")
     group.add_argument("--seed", type=int, default=0, help="seed of the starts and pixel subsampling")
+    group.add_argument("--albedo", choices=("uniform", "per-pixel"), default="uniform",
+                       help="a rig.per_image capture's diffuse albedo: uniform (default: the capture's "
+                            "material and texture) or per-pixel (fitted per pixel with the lights: a "
+                            "textured object)")
     group.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
                        help="force cast shadows on (--shadows) or off (--no-shadows); default: the capture's "
                             "\"shadows\", else on for a non-convex mesh or several objects")

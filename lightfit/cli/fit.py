@@ -84,6 +84,7 @@ class FitSettings:
     starts: int = 4
     robust: str | None = None
     per_image_robust: str | None = "huber"  # the loss of a rig.per_image capture (`fit_per_image_capture`)
+    albedo: str = "uniform"  # a rig.per_image capture's albedo model (`lightfit.photometric.PerImageOptions`)
     pixel_fraction: float = 1.0
     seed: int = 0
     shadows: bool | None = None
@@ -101,7 +102,8 @@ class FitSettings:
                    robust=None if robust in (None, "none") else robust,
                    per_image_robust="huber" if robust is None else (None if robust == "none" else robust),
                    pixel_fraction=getattr(args, "pixel_fraction", 1.0), seed=getattr(args, "seed", 0),
-                   shadows=getattr(args, "shadows", None), export_env=getattr(args, "export_env", False))
+                   shadows=getattr(args, "shadows", None), export_env=getattr(args, "export_env", False),
+                   albedo=getattr(args, "albedo", "uniform").replace("-", "_"))
 
     def options(self):
         from lightfit import FitOptions
@@ -172,7 +174,7 @@ def result_extra(capture, path: Path, name: str, view, settings: FitSettings, ti
                                else settings.robust),
                     "pixel_fraction": settings.pixel_fraction, "seed": settings.seed,
                     "per_image": settings.per_image, "precision": settings.precision,
-                    "shadows": settings.shadows},
+                    "shadows": settings.shadows, "albedo": settings.albedo},
         "versions": versions(),
         "timing": timing,
     }
@@ -264,14 +266,16 @@ def fit_per_image_capture(capture, settings: FitSettings):
     """A ``rig.per_image`` capture: every image's light and the shared specular material fitted jointly
     (`lightfit.photometric.fit_capture_per_image`), as a `FitResult` (`per_image_fit_result`). The loss is
     ``settings.per_image_robust`` (Huber unless ``--robust none``); ``--pixel-fraction F`` keeps every
-    ``round(1 / F)``-th usable pixel; ``--max-steps`` caps each LM solve."""
+    ``round(1 / F)``-th usable pixel; ``--max-steps`` caps each LM solve; ``--albedo per-pixel`` fits a
+    diffuse albedo per pixel (a textured object) instead of the capture's uniform one."""
     from lightfit.photometric import PerImageOptions, fit_capture_per_image, per_image_fit_result
     from lightfit.scene import InvalidSceneError
 
     if settings.rig is not None:
         raise InvalidSceneError("rig.per_image: the capture fits one directional light per image; --rig "
                                 "cannot change it")
-    options = PerImageOptions(robust=settings.per_image_robust, max_steps=settings.max_steps)
+    options = PerImageOptions(robust=settings.per_image_robust, max_steps=settings.max_steps,
+                              albedo=settings.albedo)
     stride = max(1, round(1.0 / settings.pixel_fraction))
     result = fit_capture_per_image(capture, options=options, pixel_stride=stride)
     return per_image_fit_result(result, [view.name for view in capture.views], precision=settings.precision)
