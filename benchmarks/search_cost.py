@@ -63,8 +63,9 @@ RIGS = {1: ("directional",), 2: ("directional", "point"), 3: ("directional", "di
 PLACES = ((30.0, 20.0), (55.0, 200.0), (45.0, 110.0), (60.0, 290.0))
 
 
-def _problem(kinds: tuple[str, ...], size: int):
-    """A built problem of the cost part's scene, its free parameters and the engine input."""
+def scene_problem(kinds: tuple[str, ...], size: int):
+    """A built problem of the cost part's scene (a Phong sphere, n = 40 fitted from 20, 16-bit linear, read
+    noise 0.005 + shot noise; the lights at `PLACES`), its free parameters and the engine input."""
     import equinox as eqx
 
     import lightfit as lf
@@ -113,7 +114,7 @@ def cost_rows(sizes, light_counts, candidates, repeats: int, partial: Path | Non
     for count in light_counts:
         kinds = RIGS[count]
         for size in sizes:
-            problem, free, member = _problem(kinds, size)
+            problem, free, member = scene_problem(kinds, size)
             batch = jax.tree_util.tree_map(lambda x: x[None], member)
             for directions in candidates:
                 options = lf.FitOptions(n_candidates=directions)

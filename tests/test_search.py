@@ -352,26 +352,16 @@ def test_the_first_start_begins_at_the_shininess_its_cost_prefers(icosphere):
 
 
 def test_giving_up_on_hopeless_solves_keeps_the_solution_and_saves_steps():
-    """A Phong sphere under two directional lights and a point light (64², 16-bit linear, n fitted; a scene
-    of `benchmarks/search_cost.py`): the engine's solve loop with the default `ABANDON_MARGIN` (a further
-    start or exchange move still 25% above the best solution after ten steps is given up) ends at the same
-    solution as the loop that solves every start and move to its end, in at most 80% of its steps."""
-    from data_synth.suite import CaptureSpec, LightPlacement, build
+    """A Phong sphere under two directional lights and a point light (64², 16-bit linear, n fitted:
+    `benchmarks.search_cost.scene_problem`): the engine's solve loop with the default `ABANDON_MARGIN` (a
+    further start or exchange move still 25% above the best solution after ten steps is given up) ends at
+    the same solution as the loop that solves every start and move to its end, in at most 80% of its
+    steps."""
+    from benchmarks.search_cost import scene_problem
     from lightfit.engine import solve_from_starts
     from lightfit.options import Thresholds
 
-    lights = (LightPlacement("directional", 30.0, 20.0, 1.0, 4.0),
-              LightPlacement("directional", 55.0, 200.0, 0.6, 4.0),
-              LightPlacement("point", 45.0, 110.0, 0.6, 4.0))
-    synth = build(CaptureSpec(name="abandon", scene="sphere", lights=lights, ks=0.3, shininess=40.0, views=1,
-                              size=64, noise=0.005, bit_depth=16, srgb=False, seed=7))
-    observations = [lf.Observation(camera, np.asarray(image, np.float32) / 65535.0)
-                    for camera, image in zip(synth.cameras, synth.images, strict=True)]
-    material = eqx.tree_at(lambda m: m.shininess, synth.material, np.float32(20.0))
-    kinds = ("directional", "directional", "point")
-    effects, free, _ = prepare(synth.mesh, material, kinds=kinds, fit_shininess=True)
-    problem, _ = lf.build_problem(synth.mesh, material, observations, effects, synth.sensor, synth.noise)
-    member = engine_input(problem, free, noise=synth.noise)
+    problem, free, member = scene_problem(("directional", "directional", "point"), 64)
     options = lf.FitOptions()
     starts = jit(select_starts, static_argnames=("free", "options"))(member, free=free, options=options)
     loop = jit(solve_from_starts, static_argnames=("free", "options", "abandon_margin"))
