@@ -148,9 +148,12 @@ class PerImageResult:
         held: what is held, in words.
         noise_known: the weights whiten by a calibrated noise model; robust: the loss (``None``, ``"huber"``);
         specular: a specular lobe was fitted; history: the robust cost after each LM step, every round.
-        albedo: with ``albedo="per_pixel"``, the ``(P, 3)`` diffuse albedo multiplier of each pixel (geometric
-            mean 1 over the pixels it is fitted at; 1 at pixels left out); else ``None``. albedo_parameters:
-            how many it fitted (3 per pixel of its support; they count against the degrees of freedom).
+        albedo: with ``albedo="per_pixel"``, the ``(P, 3)`` diffuse albedo multiplier of each pixel
+            (geometric mean 1 over the pixels it is fitted at; ``nan`` at pixels left out); else ``None``.
+            albedo_parameters: how many it fitted (3 per fitted pixel; they count against the degrees of
+            freedom).
+            albedo_image: from a capture (`fit_capture_per_image`), the same multiplier in the images'
+            ``(H, W, 3)`` layout, ``nan`` at pixels not fitted.
     """
 
     directions: np.ndarray
@@ -176,6 +179,7 @@ class PerImageResult:
     history: np.ndarray | None = None
     albedo: np.ndarray | None = None
     albedo_parameters: int = 0
+    albedo_image: np.ndarray | None = None
 
 
 def _tangent_basis(direction):
@@ -585,7 +589,8 @@ def fit_per_image_lights(gbuffer: GBuffer, observed, weights, material: Material
                      jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), material))
     anchor, chi2, covariance, sigma, steps, converged, history, albedo, support = _program(
         anchor, observed, weights, valid, gbuffer, effects, options, bool(noise_known))
-    albedo = np.asarray(albedo, np.float64) if options.albedo == "per_pixel" else None
+    albedo = np.where(np.asarray(support)[:, None], np.asarray(albedo, np.float64), np.nan) \
+        if options.albedo == "per_pixel" else None
     covariance = np.asarray(covariance, np.float64)
     K = observed.shape[0]
     local = np.diagonal(covariance)[:5 * K].reshape(K, 5)
@@ -628,7 +633,7 @@ def capture_per_image_inputs(capture, *, pixel_stride: int = 1, edge_band: int =
     weights ``(K, P, 3)`` of a one-camera capture (a normal map, or a mesh seen by one camera), with every
     ``pixel_stride``-th foreground pixel (raster order) kept and the silhouette band of ``edge_band`` pixels
     left out. Saturated and masked-out pixels get weight 0. Returns ``(gbuffer, observed, weights,
-    noise_known)``."""
+    noise_known, index)``, ``index (P,)`` the kept pixels' flat indices in the images' ``(H, W)`` grid."""
     from lightfit.fitting import capture_noise
     from lightfit.raster import silhouette_band
 
@@ -652,7 +657,7 @@ def capture_per_image_inputs(capture, *, pixel_stride: int = 1, edge_band: int =
         weights.append(np.where(ok[:, None], w * float(capture.sensor.exposure), 0.0))
     dtype = gbuffer.surface.position.dtype
     return gbuffer, jnp.asarray(np.stack(observed), dtype), jnp.asarray(np.stack(weights), dtype), \
-        noise is not None
+        noise is not None, index
 
 
 def fit_capture_per_image(capture, *, options: PerImageOptions = PerImageOptions(), pixel_stride: int = 1,
@@ -663,16 +668,22 @@ def fit_capture_per_image(capture, *, options: PerImageOptions = PerImageOptions
     if capture.rig_kinds != ("directional",):
         raise InvalidSceneError(f"per-image fit: the rig must be one directional light per image, got "
                                 f"{capture.rig_kinds}")
-    gbuffer, observed, weights, noise_known = capture_per_image_inputs(capture, pixel_stride=pixel_stride,
-                                                                      edge_band=edge_band)
+    gbuffer, observed, weights, noise_known, index = capture_per_image_inputs(
+        capture, pixel_stride=pixel_stride, edge_band=edge_band)
     specular = bool(capture.fit_ks or np.any(np.asarray(capture.material.ks) > 0))
     material = capture.material
     if specular and not np.any(np.asarray(material.ks) > 0):
         material = Material(ka=material.ka, kd=material.kd, ks=0.1, shininess=material.shininess)
     effects = Effects(light_kinds=("directional",), ambient=False, specular=specular,
                       specular_model=capture.specular_model, shading="pixel", albedo="constant")
-    return fit_per_image_lights(gbuffer, observed, weights, material, effects, options=options,
-                                noise_known=noise_known)
+    result = fit_per_image_lights(gbuffer, observed, weights, material, effects, options=options,
+                                  noise_known=noise_known)
+    if result.albedo is None:
+        return result
+    camera = capture.views[0].camera
+    image = np.full((camera.height * camera.width, 3), np.nan)
+    image[index] = result.albedo
+    return dataclasses.replace(result, albedo_image=image.reshape(camera.height, camera.width, 3))
 
 
 def per_image_fit_result(result: PerImageResult, view_names, *, precision: str = "f32",
@@ -755,4 +766,5 @@ def per_image_fit_result(result: PerImageResult, view_names, *, precision: str =
         success=success, steps=result.steps, starts=1, flags=tuple(flags), held=held, time_s=result.time_s,
         solver="lm (block-arrow Schur complement, per-image lights)", linear_solver="lu", precision=precision,
         noise_known=result.noise_known, history=result.history,
-        misfit_ratio=reduced if result.noise_known else float("nan"), light_views=names_of_views)
+        misfit_ratio=reduced if result.noise_known else float("nan"), light_views=names_of_views,
+        albedo=result.albedo_image)

@@ -73,6 +73,9 @@ class FitResult:
             added and why the next one was not, in words (`lightfit.fitting.choose_rig`).
         light_views: with one light per image (`lightfit.photometric.per_image_fit_result`), the name of the
             image each light lights (``rig.lights[k]`` lights image ``light_views[k]`` only); else empty.
+        albedo: with a per-pixel albedo (`lightfit.photometric.PerImageOptions`), the ``(H, W, 3)`` fitted
+            diffuse albedo multiplier on the material's ``kd`` in the images' layout (``nan`` at pixels not
+            fitted); else ``None``.
     """
 
     rig: LightRig
@@ -104,6 +107,7 @@ class FitResult:
     misfit_ratio: float = float("nan")
     rig_evidence: tuple[str, ...] = ()
     light_views: tuple[str, ...] = ()
+    albedo: np.ndarray | None = None
 
     @property
     def nvarys(self) -> int:

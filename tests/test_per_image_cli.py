@@ -13,6 +13,7 @@ import json
 import re
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -101,7 +102,7 @@ def test_fit_runs_the_per_image_solver_and_recovers_the_lights(capture_dir, tmp_
 def test_per_pixel_albedo_from_the_command_line(capture_dir, tmp_path):
     """``--albedo per-pixel``: the per-image solver fits a diffuse albedo per pixel with the lights (here on
     a uniform sphere: the same lights within their, larger, errors); the result says so, and its reduced
-    chi-square counts the albedo's parameters (near 1, not 1 - 3/15)."""
+    chi-square counts the albedo's parameters (near 1, not 1 - 3/15); ``albedo.png`` holds the map."""
     out = tmp_path / "out"
     assert cli.main(["fit", str(capture_dir), "--out", str(out), "--robust", "none", "--albedo", "per-pixel",
                      "--no-plots"]) == 0
@@ -113,6 +114,13 @@ def test_per_pixel_albedo_from_the_command_line(capture_dir, tmp_path):
     assert np.all(error < 4.0 * sigma), (error, sigma)
     assert 0.9 < data["statistics"]["reduced_chi2"] < 1.1
     assert any("albedo: a diffuse multiplier per pixel" in words for words in data["held"])
+    # the map: 16-bit linear, in the images' layout, ~1 on this uniform sphere
+    stored = cv2.imread(str(out / capture_dir.name / data["albedo"]["file"]), cv2.IMREAD_UNCHANGED)
+    assert stored.dtype == np.uint16 and stored.shape == (SIZE, SIZE, 3)
+    fitted = np.all(stored > 0, axis=-1)
+    assert fitted.sum() == data["albedo"]["pixels"] > 0
+    multiplier = stored[fitted].astype(np.float64) / 65535.0 / data["albedo"]["scale"]
+    assert abs(np.median(multiplier) - 1.0) < 0.02
 
 def test_inadequate_per_image_fit_exits_1(capture_dir, tmp_path, capsys):
     # the same photos with a noise model 10x too optimistic: the fit converges, the chi-square refutes it

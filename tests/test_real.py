@@ -255,7 +255,8 @@ def test_per_pixel_albedo_recovers_the_lights_of_a_textured_object():
     true_map = paint.reshape(-1, 3)[index]
     true_map = true_map / np.exp(np.mean(np.log(true_map)))  # one gauge: the white lobe fixes the colors
     assert fitted.albedo.shape == true_map.shape
-    assert np.median(np.abs(fitted.albedo / true_map - 1.0)) < 0.02
+    assert np.nanmedian(np.abs(fitted.albedo / true_map - 1.0)) < 0.02
+    assert np.count_nonzero(np.isfinite(fitted.albedo[:, 0])) * 3 == fitted.albedo_parameters
     dof = fitted.ndata - fitted.covariance.shape[0] - fitted.albedo_parameters
     assert 0.85 < fitted.chi2 / dof < 1.1, fitted.chi2 / dof
     uniform = results["uniform"]

@@ -9,6 +9,8 @@ image, ``OUT/<capture>/<image name>/``):
 ``report.txt``    `lightfit.fit_report` (errors against ``truth.json`` when the capture has one)
 ``fit.png``       per view: observed | fitted | residual heat map (whitened by the noise model)
 ``convergence.png`` the cost after each solver step, log scale
+``albedo.png``    with ``--albedo per-pixel`` (a ``rig.per_image`` capture): the fitted albedo multiplier map,
+                  16-bit linear (its scale and meaning in ``result.json``'s ``albedo``)
 ``environment.json``, ``environment.png``, ``environment.exr`` (or ``.tiff``)  with ``--export-env`` and an
                   SH environment in the rig: coefficients, ARCore's 27-float layout, lat-long images
                   (`lightfit.capture.environment`)
@@ -223,6 +225,8 @@ def write_result_folder(folder: Path, capture, result, views, extra: dict, repor
 
     folder.mkdir(parents=True, exist_ok=True)
     write_text(folder / REPORT_FILE, report)
+    if result.albedo is not None:
+        extra["albedo"] = write_albedo(folder / ALBEDO_FILE, result.albedo)
     if plots:
         start = time.perf_counter()
         try:
@@ -246,6 +250,24 @@ def write_result_folder(folder: Path, capture, result, views, extra: dict, repor
     data = json_safe(result_to_json(result, extra=extra))
     write_result_json(folder / RESULT_FILE, data)  # last: a folder with a result.json is complete
     return data
+
+
+ALBEDO_FILE = "albedo.png"
+
+
+def write_albedo(path: Path, albedo) -> dict:
+    """A per-pixel albedo fit's ``(H, W, 3)`` multiplier map (``nan`` where not fitted) as a 16-bit linear
+    PNG, scaled so that its largest value is the top code; returns what ``result.json`` says of it."""
+    import numpy as np
+
+    from lightfit.capture.images import write_image
+
+    fitted = np.all(np.isfinite(albedo), axis=-1)
+    top = float(np.max(albedo[fitted])) if fitted.any() else 1.0
+    write_image(path, np.where(fitted[..., None], albedo / top, 0.0), bit_depth=16)
+    return {"file": path.name, "pixels": int(fitted.sum()), "scale": 1.0 / top,
+            "meaning": "diffuse albedo multiplier on the material's kd (geometric mean 1 over the fitted "
+                       "pixels), times scale, as 16-bit linear codes / 65535; 0 where not fitted"}
 
 
 def export_environment(folder: Path, result) -> None:
