@@ -9,8 +9,8 @@ The scene and the whole fit are `benchmarks/engine.py`'s (one directional light 
 1% read noise; rasterize + `build_problem` + `fit_batch` of one). Per size: warm-up fits, then ``--repeats``
 steady fits under ``jax.profiler.trace(create_perfetto_trace=True)``; the trace (Chrome-trace JSON) is kept
 as ``--out``/trace_<size>.json.gz and summarized for the last fit. On a GPU the kernels are the device
-stream's events; on the CPU the "kernels" are XLA:CPU's thunks (fusions, library calls) on its threads,
-which overlap, so the busy time there is a sum over threads. Measures; asserts nothing.
+stream's events. For accelerators: XLA:CPU's traces name no modules (the CPU's per-part times are
+`benchmarks/engine_profile.py`'s). Measures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -62,13 +62,14 @@ def _family(name: str) -> str:
 def summarize(path: Path, log) -> dict:
     """Print the summary of one trace (module docstring); returns the engine program's figures."""
     events = _events(path)
-    on_device = [e for e in events if e["process"].startswith("/device:")]
-    # XLA:CPU's thunks run on the host's XLA threads; XLA:GPU's kernels on the device's streams
-    kernels = on_device or [e for e in events if "XLA" in e["thread"] and e["thread"] != "python"]
+    kernels = [e for e in events if e["process"].startswith("/device:")]  # the device streams' events
     modules = sorted((e for e in events if "XLA" in e["name"] and "module" in e["name"]),
                      key=lambda e: e["ts"])
     if not modules:
-        raise SystemExit(f"{path}: no XLA module events (was the trace taken around a fit?)")
+        # XLA:CPU's traces name no modules and run programs asynchronously to the host's calls: the per-part
+        # times on the CPU are `benchmarks/engine_profile.py`'s
+        raise SystemExit(f"{path}: no XLA module events: a trace of the CPU backend, or not taken around a "
+                         "fit; this summary is for accelerators (on the CPU: benchmarks/engine_profile.py)")
     engine = [m for m in modules if ENGINE_PROGRAM in m["name"]]
     last = engine[-1] if engine else modules[-1]
     # the programs of the last fit: from the module before the engine's that ends the previous fit
