@@ -37,12 +37,21 @@ from lightfit.effects import Effects, shadows_for
 from lightfit.engine import EngineInput, NoiseParameters, fit_on_devices, fit_one
 from lightfit.numerics import chi2_quantile_999
 from lightfit.options import FitOptions
-from lightfit.params import FreeParameters
-from lightfit.problem import Observation, Problem, build_problem, model_values, whiten
+from lightfit.params import FreeParameters, Parameterization
+from lightfit.problem import (
+    Observation,
+    Problem,
+    build_problem,
+    model_values,
+    residuals_and_jacobian,
+    whiten,
+    whitened,
+)
 from lightfit.result import FitResult
 from lightfit.scene import (
     DEFAULT_AREA_SAMPLES,
     LIGHT_KINDS,
+    MAX_AREA_SAMPLES,
     AmbientLight,
     AreaLight,
     DirectionalLight,
@@ -269,7 +278,7 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
 def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameters], *,
               options: FitOptions = FitOptions(), initial_rigs: list[LightRig | None] | None = None,
               templates: list[tuple | None] | None = None, noises: list[NoiseModel | None] | None = None,
-              helds: list[tuple[str, ...]] | None = None, devices=None, progress=None
+              helds: list[tuple[str, ...]] | None = None, devices=None, progress=None, _area_round: int = 0
               ) -> tuple[list[FitResult | Exception], BatchStats]:
     """Fit many independent problems, grouped by static structure, each group one compiled vmapped program.
 
@@ -354,7 +363,102 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
     used = sum(problems[i].num_used for i in members)
     stats = BatchStats(groups=len(groups), members=count, padding_fraction=1.0 - used / max(padded, 1),
                        devices=len(devices), solve_s=solve_s, assess_s=time.perf_counter() - assess_start)
+    outcomes = _refine_area_grids(outcomes, problems, frees, options, noises, helds, devices, _area_round)
     return outcomes, stats
+
+
+# ------------------------------------------------------------------------------------------ area-light grids
+
+# An area light is shaded as a grid of point samples (the midpoint rule; its error falls as 1 / n^2 with n
+# samples per side). The capture states a grid for a 0.5% irradiance error
+# (`lightfit.scene.area_samples_for`), which with many pixels is a bias of several standard errors (the area
+# light at 512²: 5, `benchmarks/results/accuracy_vs_time_cpu-s20.md`). After a fit the grid's bias on the
+# fitted parameters is estimated (`area_grid_bias`); above ``FitOptions.area_grid_bias`` standard errors
+# (when set: the check and its refits cost time) the fit is solved again from its solution on a finer grid,
+# at most `AREA_GRID_ROUNDS` times.
+AREA_GRID_ROUNDS = 2
+
+
+def with_area_grid(rig: LightRig, scale: float = 1.0, samples: int | None = None) -> LightRig:
+    """``rig`` with every area light's ``samples_per_side`` multiplied by ``scale`` (rounded up, at most
+    `MAX_AREA_SAMPLES`) or set to ``samples``."""
+    lights = []
+    for light in rig.lights:
+        if isinstance(light, AreaLight):
+            n = samples if samples is not None else int(np.ceil(light.samples_per_side * scale))
+            light = AreaLight(light.center, light.normal, light.size, light.intensity,
+                              samples_per_side=int(min(max(n, 1), MAX_AREA_SAMPLES)))
+        lights.append(light)
+    return LightRig(lights, rig.ambient, rig.environment)
+
+
+@functools.partial(jit, static_argnames=("free",))
+def area_grid_bias(problem: Problem, free: FreeParameters, coarse: LightRig, fine: LightRig,
+                   material: Material) -> jax.Array:
+    """The largest ``|bias| / standard error`` over the fitted parameters that ``coarse``'s area-light
+    grids cause at the solution ``coarse``, ``material``, against ``fine`` (the same rig on finer grids).
+
+    The midpoint rule's error falls as ``1 / n^2``: the coarse model's error is about ``4/3 (m_fine -
+    m_coarse)`` on grids twice as fine (Richardson). Its whitened image ``e`` moves the least-squares
+    solution by ``(J^T J)^+ J^T e`` (linearized at the solution), against the standard errors ``sqrt(diag
+    (J^T J)^+)`` (known noise; the ratio does not depend on the noise's scale)."""
+    param = Parameterization.anchored(coarse, material, free, problem.length_scale)
+    residual, jacobian = residuals_and_jacobian(param.zeros(), problem, param)
+    error = 4.0 / 3.0 * (whitened(problem, model_values(problem, fine, material), None, 0.0) - residual)
+    inverse = jnp.linalg.pinv(jacobian.T @ jacobian, rtol=1e-7, hermitian=True)
+    std = jnp.sqrt(jnp.maximum(jnp.diagonal(inverse), 0.0))
+    shift = inverse @ (jacobian.T @ error)
+    return jnp.max(jnp.where(std > 0, jnp.abs(shift) / jnp.where(std > 0, std, 1.0), 0.0))
+
+
+def _grid_words(rig: LightRig, bias: float, short: bool) -> str:
+    """The ``held`` words of a checked area-light grid; ``short``: still above the asked limit."""
+    sides = sorted({light.samples_per_side for light in rig.lights if isinstance(light, AreaLight)})
+    grid = "/".join(f"{n}x{n}" for n in sides)
+    if short:
+        return (f"area light grid: {grid} samples, as fine as the fit refines it; its quadrature still moves "
+                f"the fitted parameters by up to {bias:.2g} standard errors")
+    return f"area light grid: {grid} samples (its quadrature moves no fitted parameter by more than " \
+           f"{bias:.2g} standard errors)"
+
+
+def _refine_area_grids(outcomes: list, problems: list[Problem], frees: list[FreeParameters],
+                       options: FitOptions, noises: list, helds: list, devices, area_round: int) -> list:
+    """`fit_batch`'s last step with ``options.area_grid_bias`` set: each fitted member with area lights (and
+    no cast shadows: their visibility is traced on the grid) whose grid biases it by more than that many
+    standard errors is solved again from its solution on a grid refined by the 1 / n^2 law; every checked
+    member's ``held`` words say the grid and its bias."""
+    limit = options.area_grid_bias
+    if limit is None:
+        return outcomes
+    again: dict[int, LightRig] = {}
+    for index, outcome in enumerate(outcomes):
+        if not isinstance(outcome, FitResult) or "area" not in frees[index].kinds \
+                or problems[index].effects.shadows or not np.all(np.isfinite(outcome.values)):
+            continue
+        rig = outcome.rig
+        try:
+            bias = float(area_grid_bias(problems[index], frees[index], rig, with_area_grid(rig, 2.0),
+                                        outcome.material))
+        except Exception:  # noqa: BLE001 -- the check is advice: a fit keeps its result without it
+            continue
+        sides = [light.samples_per_side for light in rig.lights if isinstance(light, AreaLight)]
+        capped = all(n >= MAX_AREA_SAMPLES for n in sides)
+        if bias > limit and not capped and area_round < AREA_GRID_ROUNDS:
+            again[index] = with_area_grid(rig, max(np.sqrt(bias / limit), 1.25))
+        else:
+            outcomes[index] = dataclasses.replace(outcome, held=outcome.held + (
+                _grid_words(rig, bias, bias > limit),))
+    if not again:
+        return outcomes
+    order = sorted(again)
+    refined, _ = fit_batch([problems[i] for i in order], [frees[i] for i in order], options=options,
+                           initial_rigs=[again[i] for i in order], noises=[noises[i] for i in order],
+                           helds=[helds[i] for i in order], devices=devices, _area_round=area_round + 1)
+    for index, result in zip(order, refined, strict=True):
+        if isinstance(result, FitResult):
+            outcomes[index] = dataclasses.replace(result, time_s=outcomes[index].time_s + result.time_s)
+    return outcomes
 
 
 # ------------------------------------------------------------------------------------------ single fits

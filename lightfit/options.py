@@ -99,6 +99,10 @@ class FitOptions:
             (seen from the object) are excluded from the fit.
         edge_band: foreground pixels within this many pixels of the G-buffer's silhouette (coverage edge) are
             left out (default 1): a real photo's silhouette pixels mix object and background. 0 keeps them.
+        area_grid_bias: ``None`` (default) shades area lights on the grid the capture states; a number ``z``
+            refines it after the fit until its quadrature moves no fitted parameter by more than ``z``
+            standard errors (`lightfit.fitting.area_grid_bias`; each refinement solves again from the
+            solution: accuracy at a cost in time, e.g. 3.9 -> 216 s at 512² for z = 0.3). Host-only.
     """
 
     solver: SolverName = "lm"
@@ -120,6 +124,7 @@ class FitOptions:
     shadow_rounds: int = 6
     shadow_margin_deg: float = 1.0
     edge_band: int = 1
+    area_grid_bias: float | None = None
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -140,6 +145,8 @@ class FitOptions:
             raise InvalidSceneError(f"fit: accept_chi2 must be > 0, got {self.accept_chi2}")
         if not isinstance(self.edge_band, int) or self.edge_band < 0:
             raise InvalidSceneError(f"fit: edge_band must be an int >= 0, got {self.edge_band!r}")
+        if self.area_grid_bias is not None and not self.area_grid_bias > 0:
+            raise InvalidSceneError(f"fit: area_grid_bias must be None or > 0, got {self.area_grid_bias!r}")
         if self.search_misfit is not None and not self.search_misfit > 0:
             raise InvalidSceneError(f"fit: search_misfit must be > 0 or None, got {self.search_misfit}")
         if self.shadow_rounds < 1 or not self.shadow_margin_deg >= 0:
@@ -162,8 +169,9 @@ class FitOptions:
 
     def for_engine(self) -> FitOptions:
         """These options with the host-only ``edge_band`` (used when pixels are gathered, never on the
-        device) at its default, so that it is not part of the compiled program's key."""
-        return dataclasses.replace(self, edge_band=FitOptions.edge_band)
+        device) and ``area_grid_bias`` (a check after the program) at their defaults, so that they are not
+        part of the compiled program's key."""
+        return dataclasses.replace(self, edge_band=FitOptions.edge_band, area_grid_bias=None)
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

@@ -119,3 +119,33 @@ def test_rule_rejects_a_bad_tolerance():
     light = lf.AreaLight(center=(0.0, 0.0, 2.0), normal=(0.0, 0.0, -1.0))
     with pytest.raises(lf.InvalidSceneError, match="tolerance"):
         area_samples_for(light, np.zeros((1, 3)), tolerance=0.0)
+
+
+def test_the_fit_refines_an_area_grid_until_its_bias_is_below_the_asked_standard_errors():
+    """``FitOptions(area_grid_bias=z)``: after the fit `lightfit.fitting.area_grid_bias` estimates how far
+    the area light's quadrature moves the fitted parameters (Richardson against a grid twice as fine,
+    projected on the Jacobian) and, above ``z`` standard errors, the fit is solved again on a finer grid.
+    On data_synth's area capture (rendered on a 0.1% grid, stating a 0.5% one) at 64²: the stated grid's
+    estimated bias is above 0.25 standard errors; with z = 0.25 the fit ends on a finer grid and says that
+    its bias is below 0.25. Without the option nothing is checked."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    common = pytest.importorskip("benchmarks.common", reason="benchmarks/ is part of the repository")
+    from lightfit.fitting import area_grid_bias, with_area_grid
+
+    capture = common.build_capture("area", 64)
+    plain = common.full_fit(capture, lf.FitOptions())
+    assert plain.success and not any("area light grid" in words for words in plain.held)
+    effects = common.effects_for(capture)
+    problem = common.build(capture, effects)
+    stated = plain.rig.lights[0].samples_per_side
+    finer = with_area_grid(plain.rig, 2.0)
+    before = float(area_grid_bias(problem, common.free_for(effects), plain.rig, finer, plain.material))
+    assert before > 0.25, before
+    refined = common.full_fit(capture, lf.FitOptions(area_grid_bias=0.25))
+    assert refined.success and refined.rig.lights[0].samples_per_side > stated
+    words = [w for w in refined.held if w.startswith("area light grid")]
+    assert len(words) == 1 and "moves no fitted parameter by more than" in words[0], refined.held
+    assert float(words[0].split("more than ")[1].split(" ")[0]) <= 0.25
