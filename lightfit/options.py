@@ -102,7 +102,7 @@ class FitOptions:
         area_grid_bias: ``None`` (default) shades area lights on the grid the capture states; a number ``z``
             refines it after the fit until its quadrature moves no fitted parameter by more than ``z``
             standard errors (`lightfit.fitting.area_grid_bias`; each refinement solves again from the
-            solution: accuracy at a cost in time, e.g. 3.9 -> 216 s at 512² for z = 0.3). Host-only.
+            solution: accuracy at a cost in time, e.g. 4.6 -> 216 s at 512² for z = 0.3). Host-only.
     """
 
     solver: SolverName = "lm"
