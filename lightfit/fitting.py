@@ -379,13 +379,13 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
 AREA_GRID_ROUNDS = 2
 
 
-def with_area_grid(rig: LightRig, scale: float = 1.0, samples: int | None = None) -> LightRig:
+def with_area_grid(rig: LightRig, scale: float) -> LightRig:
     """``rig`` with every area light's ``samples_per_side`` multiplied by ``scale`` (rounded up, at most
-    `MAX_AREA_SAMPLES`) or set to ``samples``."""
+    `MAX_AREA_SAMPLES`)."""
     lights = []
     for light in rig.lights:
         if isinstance(light, AreaLight):
-            n = samples if samples is not None else int(np.ceil(light.samples_per_side * scale))
+            n = int(np.ceil(light.samples_per_side * scale))
             light = AreaLight(light.center, light.normal, light.size, light.intensity,
                               samples_per_side=int(min(max(n, 1), MAX_AREA_SAMPLES)))
         lights.append(light)
