@@ -264,7 +264,10 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
                 delta_chi2=chi2_fit - chi2_true, threshold=threshold,
                 global_basin=global_basin, wrong_success=bool(result.success and not global_basin),
                 max_angle_deg=max(angle_errors), max_sigma=max(sigma_errors) if sigma_errors else 0.0,
-                starts=result.starts, steps=result.steps, fit_s=fit_s, steady_fit_s=steady_fit_s)
+                starts=result.starts, steps=result.steps, fit_s=fit_s, steady_fit_s=steady_fit_s,
+                shadows_unstable=any("lit set still changed" in flag for flag in result.flags),
+                second_attempt=next((("kept" if "the second is kept" in word else "tried")
+                                     for word in result.held if "second attempt (" in word), ""))
 
 
 def _worker(args):
@@ -284,7 +287,7 @@ def rejudged_success(row: dict, accept_chi2: float | None = None) -> bool:
     converged = row["status"] == "converged" or row["status"].startswith("inadequate: reduced chi-square")
     nvarys = sum(5 if kind == "directional" else 6 for kind in row["kinds"].split("+")) + 3 + row["specular"]
     limit = float(lf.FitOptions(accept_chi2=accept_chi2).reduced_chi2_limit(3 * row["pixels"] - nvarys))
-    return bool(converged and row["reduced_chi2"] <= limit)
+    return bool(converged and row["reduced_chi2"] <= limit and not row.get("shadows_unstable", False))
 
 
 def summarize(rows: list[dict]) -> dict:

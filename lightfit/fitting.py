@@ -603,6 +603,88 @@ def _pixel_part(visibility: tuple) -> tuple:
     return visibility[0] if len(visibility) == 2 and isinstance(visibility[0], tuple) else visibility
 
 
+#: Distances (object radii) of the point lights whose shadows a second attempt's first round avoids
+#: (`unshadowed_pixels`), with point or area lights in the rig: the near rungs of
+#: `lightfit.init.DISTANCE_LADDER`, where a light's shadows differ most from a directional light's (the
+#: far rungs cast nearly the directional candidates' shadows).
+UNSHADOWED_RUNGS = (1.5, 2.5)
+#: At most this many pixels are traced for `unshadowed_pixels` (evenly spaced among the real ones): the
+#: rays are pixels x candidate lights, and a start needs no more pixels than the search scores.
+UNSHADOWED_MAX_PIXELS = 4096
+#: A second attempt runs only when its first round keeps at least this many pixels per fitted parameter.
+UNSHADOWED_MIN_PIXELS_PER_PARAMETER = 10
+
+
+def unshadowed_pixels(mesh: Mesh, problem: Problem, kinds: tuple[str, ...], count: int) -> np.ndarray:
+    """``(P,)`` bool: real pixels of ``problem`` that no candidate light of the search shadows: directional
+    lights toward the search's Fibonacci set of ``count`` directions (`lightfit.init.fibonacci_directions`
+    within `lightfit.init.SEARCH_CONE_DEG` of the camera side) and, when ``kinds`` has point or area lights,
+    point lights at `UNSHADOWED_RUNGS` radii toward the same directions (an area light by its center).
+    On those pixels the shading without cast shadows is exact for every candidate rig the search scores,
+    whatever the lights' visibility. At most `UNSHADOWED_MAX_PIXELS` of them are traced (evenly spaced);
+    the others are left out. Host NumPy (ray casting, `lightfit.shadows.never_shadowed`)."""
+    from lightfit.init import SEARCH_CONE_DEG, fibonacci_directions
+    from lightfit.shadows import never_shadowed
+
+    valid = np.asarray(problem.valid)
+    real = np.flatnonzero(valid)
+    traced = real[np.linspace(0, len(real) - 1, UNSHADOWED_MAX_PIXELS).astype(int)] \
+        if len(real) > UNSHADOWED_MAX_PIXELS else real
+    surface = problem.gbuffer.surface
+    side = np.sum(np.asarray(surface.view_dir, np.float64)[real], axis=0)
+    side = side / max(float(np.linalg.norm(side)), 1e-12)
+    directions = np.asarray(fibonacci_directions(count, jnp.asarray(side), SEARCH_CONE_DEG), np.float64)
+    lights = [DirectionalLight(direction=d) for d in directions]
+    if any(kind in ("point", "area") for kind in kinds):
+        center, radius = np.asarray(problem.center, np.float64), float(problem.length_scale)
+        lights += [PointLight(position=center + rung * radius * d) for rung in UNSHADOWED_RUNGS
+                   for d in directions]
+    free = np.zeros(len(valid), bool)
+    free[traced] = never_shadowed(mesh, np.asarray(surface.position)[traced],
+                                  np.asarray(surface.normal)[traced], lights)
+    return free
+
+
+def _unit_visibility(problem: Problem, template: LightRig) -> tuple:
+    """Every light fully visible at every pixel (and vertex, for per-vertex shading)."""
+    count = np.shape(problem.valid)[0]
+    samples = [light.samples_per_side ** 2 if light.kind == "area" else 1 for light in template.lights]
+    visibility = tuple(np.ones((count, s)) for s in samples)
+    if problem.effects.shading == "vertex":
+        vertices = problem.gbuffer.vertex_surface.position.shape[0]
+        visibility = (visibility, tuple(np.ones((vertices, s)) for s in samples))
+    return visibility
+
+
+def _shadow_rounds(mesh: Mesh, problem: Problem, free: FreeParameters, options: FitOptions, start,
+                   visibility: tuple, keep: np.ndarray, fit_kwargs: dict, *, min_solves: int = 1
+                   ) -> tuple[FitResult, int, np.ndarray, bool]:
+    """`fit_shadowed`'s rounds from ``start`` (a rig or ``None``) with the first round's ``visibility`` and
+    rows ``keep``: the last result, the solves run, the rows its solve used and whether the lit set was
+    stable. At least ``min_solves`` solves run (a first round on a subset of the rows is followed by one on
+    all of them, even where its own rows are stable)."""
+    valid = np.asarray(problem.valid)
+    stable = False
+    solves = 0
+    for _ in range(options.shadow_rounds):
+        solves += 1
+        current = with_shadow_state(problem, visibility, keep)
+        result = fit_problem(current, free, options=options, initial_rig=start, **fit_kwargs)
+        if not np.all(np.isfinite(result.values)):
+            break
+        new_visibility, new_keep = shadow_state(mesh, problem, result.rig, valid, options.shadow_margin_deg)
+        disputed = disputed_pixels(with_shadow_state(problem, new_visibility, new_keep), result.rig,
+                                   result.material) & new_keep
+        changed = np.zeros(len(valid), bool)
+        for old, new in zip(_pixel_part(visibility), _pixel_part(new_visibility), strict=True):
+            changed |= np.any(old != new, axis=1)
+        stable = not np.any(keep & (changed | disputed)) and solves >= min_solves
+        if stable:
+            break
+        visibility, keep, start = new_visibility, new_keep & ~disputed, result.rig
+    return result, solves, keep, stable
+
+
 def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options: FitOptions = FitOptions(),
                  initial_rig: LightRig | None = None, noise: NoiseModel | None = None,
                  templates: tuple | None = None, held: tuple[str, ...] = ()) -> FitResult:
@@ -615,50 +697,120 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
     **Rule:** stop when the lit set is unchanged, i.e. no pixel a solve used has, at its solution, another
     visibility of any light sample, or is disputed; at most ``options.shadow_rounds`` solves. The result's
     ``held`` words say how many solves ran and how many pixels were excluded; a lit set still changing at the
-    cap is flagged. Every solve is the same compiled program (same shapes: only visibility and weights
-    change).
+    cap is flagged, and such a fit is not a success (`_unsettled`). Every solve is the same compiled program
+    (same shapes: only visibility and weights change).
+
+    **Second attempt.** Without an initial rig, round 0's search scores every candidate without shadows, so
+    where the object shadows itself the true rig can score worse than a wrong one (it predicts light in the
+    shadows), and the rounds then refine a wrong basin. When that fit is not a success, the rounds run again
+    from a round 0 on only the pixels that no candidate light of the search shadows (`unshadowed_pixels`:
+    there the search's scores are exact) and the better outcome is kept (`_second_attempt`: compared on the
+    same pixels, each with its own visibility; a success unless the other basin is clearly lower). Of the 20
+    shadowed recovery scenes (tori, one blob; 2-4 lights) whose fit was not a success, 14 reached the global
+    basin this way (`benchmarks/results/recovery_cpu-s21-shadowed.md`). It can still fail where those pixels
+    do not tell the lights apart (a light that mostly lights the parts that can be shadowed).
     """
     if not problem.effects.shadows:
         raise InvalidSceneError("fit_shadowed: the problem's effects have shadows off")
+    began = time.perf_counter()
     valid = np.asarray(problem.valid)
     template = template_rig(free.kinds, initial_rig=initial_rig, templates=templates)
+    fit_kwargs = dict(noise=noise, templates=templates, held=held)
     if initial_rig is not None:
         visibility, keep = shadow_state(mesh, problem, initial_rig, valid, options.shadow_margin_deg)
     else:
-        samples = [light.samples_per_side ** 2 if light.kind == "area" else 1 for light in template.lights]
-        visibility = tuple(np.ones((len(valid), s)) for s in samples)
-        if problem.effects.shading == "vertex":
-            count = problem.gbuffer.vertex_surface.position.shape[0]
-            visibility = (visibility, tuple(np.ones((count, s)) for s in samples))
-        keep = valid
-    start = initial_rig
-    stable = False
-    solves = 0
-    for _ in range(options.shadow_rounds):
-        solves += 1
-        current = with_shadow_state(problem, visibility, keep)
-        result = fit_problem(current, free, options=options, initial_rig=start, noise=noise,
-                             templates=templates, held=held)
-        if not np.all(np.isfinite(result.values)):
-            break
-        new_visibility, new_keep = shadow_state(mesh, problem, result.rig, valid, options.shadow_margin_deg)
-        disputed = disputed_pixels(with_shadow_state(problem, new_visibility, new_keep), result.rig,
-                                   result.material) & new_keep
-        changed = np.zeros(len(valid), bool)
-        for old, new in zip(_pixel_part(visibility), _pixel_part(new_visibility), strict=True):
-            changed |= np.any(old != new, axis=1)
-        stable = not np.any(keep & (changed | disputed))
-        if stable:
-            break
-        visibility, keep, start = new_visibility, new_keep & ~disputed, result.rig
+        visibility, keep = _unit_visibility(problem, template), valid
+    result, solves, keep, stable = _shadow_rounds(mesh, problem, free, options, initial_rig, visibility, keep,
+                                                  fit_kwargs)
+    result = _unsettled(result, solves, stable)
+    second = ""
+    if initial_rig is None and not result.success:
+        result, keep, solves, second = _second_attempt(mesh, problem, free, options, template, fit_kwargs,
+                                                       result, keep, solves)
     excluded = int(np.count_nonzero(valid & ~keep))
     words = (f"shadows: visibility held fixed per solve, {solves} solve(s); {excluded} pixels of "
              f"{int(valid.sum())} excluded (visibility flips within {options.shadow_margin_deg:g} deg, or "
-             "the photo contradicts it)",)
-    flags = result.flags
-    if not stable:
-        flags = flags + (f"shadows: the lit set still changed after {solves} solve(s) (shadow_rounds)",)
-    return dataclasses.replace(result, held=tuple(result.held) + words, flags=flags)
+             f"the photo contradicts it){second}",)
+    return dataclasses.replace(result, held=tuple(result.held) + words, time_s=time.perf_counter() - began)
+
+
+def _second_attempt(mesh: Mesh, problem: Problem, free: FreeParameters, options: FitOptions,
+                    template: LightRig, fit_kwargs: dict, first: FitResult, first_keep: np.ndarray,
+                    first_solves: int) -> tuple[FitResult, np.ndarray, int, str]:
+    """`fit_shadowed`'s second attempt (its docstring) after ``first`` failed: the result kept, its rows,
+    the solves of both attempts and the words for ``held``. The attempts are compared on the same pixels
+    (`common_chi2`); a success whose chi-square there is above the other's by more than the 99.9% quantile
+    (of a chi-square with as many degrees of freedom as parameters) is contradicted by that basin and is
+    not kept as a success (recovery scene 45)."""
+    rows = unshadowed_pixels(mesh, problem, free.kinds, options.n_candidates)
+    used = int(np.count_nonzero(rows))
+    if used < UNSHADOWED_MIN_PIXELS_PER_PARAMETER * free.size:
+        return first, first_keep, first_solves, (
+            f"; no second attempt: only {used} pixels are unshadowed by every candidate light (fewer than "
+            f"{UNSHADOWED_MIN_PIXELS_PER_PARAMETER} per fitted parameter)")
+    second, solves, keep, stable = _shadow_rounds(mesh, problem, free, options, None,
+                                                  _unit_visibility(problem, template), rows, fit_kwargs,
+                                                  min_solves=min(2, options.shadow_rounds))
+    second = _unsettled(second, solves, stable)
+    first_chi2, second_chi2, common = common_chi2(mesh, problem, first, second, options.shadow_margin_deg)
+    margin = float(chi2_quantile_999(len(second.names)))
+    take_second = second_chi2 < first_chi2
+    if second.success != first.success:  # the success, unless the other basin beats it clearly
+        take_second = (second_chi2 <= first_chi2 + margin) if second.success \
+            else (first_chi2 > second_chi2 + margin)
+    words = (f"; a second attempt ({solves} solve(s)) started on the {used} pixels no candidate light "
+             f"shadows, after the first ({first_solves} solve(s)) ended '{first.status}': the "
+             f"{'second' if take_second else 'first'} is kept (chi-square {second_chi2:.6g} against "
+             f"{first_chi2:.6g} on the {common} pixels both keep)")
+    result, kept, other = (second, second_chi2, first_chi2) if take_second \
+        else (first, first_chi2, second_chi2)
+    if result.success and kept > other + margin:
+        result = dataclasses.replace(result, success=False, status=(
+            f"inadequate: another basin (the other attempt) reaches a chi-square {kept - other:.4g} lower on "
+            f"the same {common} pixels (more than the 99.9% quantile, {margin:.4g})"))
+    return result, keep if take_second else first_keep, first_solves + solves, words
+
+
+@functools.partial(jit, static_argnames="free")
+def _chi2_program(problem: Problem, free: FreeParameters, rig: LightRig, material: Material) -> jax.Array:
+    del free  # the key: the problem's structure is the fit's
+    return jnp.sum(whitened(problem, model_values(problem, rig, material), None, 0.0) ** 2)
+
+
+def common_chi2(mesh: Mesh, problem: Problem, first: FitResult, second: FitResult, margin_deg: float
+                ) -> tuple[float, float, int]:
+    """The plain chi-squares of two shadowed fits' solutions on the same rows, each shaded with its own
+    lights' visibility, with the problem's weights (the same for both), and how many rows: the real pixels
+    neither solution's shadow edges (visibility flipping within ``margin_deg``) leave out. Their own
+    chi-squares are not comparable: each was taken on its own rows, without the pixels its own
+    shadows disputed."""
+    valid = np.asarray(problem.valid)
+    first_visibility, first_keep = shadow_state(mesh, problem, first.rig, valid, margin_deg)
+    second_visibility, second_keep = shadow_state(mesh, problem, second.rig, valid, margin_deg)
+    keep = first_keep & second_keep
+    values = []
+    for visibility, result in ((first_visibility, first), (second_visibility, second)):
+        scored = with_shadow_state(problem, visibility, keep)
+        chi2 = float(_chi2_program(scored, None, result.rig, result.material)) \
+            if np.all(np.isfinite(result.values)) else float("inf")
+        values.append(chi2 if np.isfinite(chi2) else float("inf"))
+    return values[0], values[1], int(np.count_nonzero(keep))
+
+
+def _unsettled(result: FitResult, solves: int, stable: bool) -> FitResult:
+    """``result`` of `_shadow_rounds` with the verdict on its lit set: when it still changed at the last
+    solve, that solve's visibility is not its own solution's, and the rounds alternate between states; such a
+    fit is flagged and is not a success (recovery scene 45: a torus with four lights, a rig 126 deg off whose
+    reduced chi-square of 1.02 passed, with its lit set still changing after six solves)."""
+    if stable:
+        return result
+    flags = tuple(result.flags) + (f"shadows: the lit set still changed after {solves} solve(s) "
+                                   "(shadow_rounds)",)
+    if not result.success:
+        return dataclasses.replace(result, flags=flags)
+    status = (f"inadequate: the lit set of the cast shadows still changed after {solves} solve(s) "
+              "(shadow_rounds): the solution's own visibility was never fitted")
+    return dataclasses.replace(result, flags=flags, status=status, success=False)
 
 
 # ------------------------------------------------------------------------------------------ captures

@@ -313,6 +313,17 @@ def rig_visibility(mesh: Mesh, position, normal, rig: LightRig, *, bias: float |
     return tuple(light_visibility(mesh, position, normal, light, bias=bias) for light in rig.lights)
 
 
+def never_shadowed(mesh: Mesh, position: Float[Array, "N 3"], normal: Float[Array, "N 3"], lights, *,
+                   bias: float | None = None) -> np.ndarray:
+    """``(N,)`` bool: the points that none of ``lights`` (any sample of any of them) shadows. Where the
+    points were not shadowed by any candidate light of a search, the shading without cast shadows is exact
+    for every candidate rig (`lightfit.fitting.fit_shadowed` starts its second attempt there)."""
+    free = np.ones(np.shape(position)[0], bool)
+    for light in lights:
+        free &= np.all(light_visibility(mesh, position, normal, light, bias=bias) > 0, axis=1)
+    return free
+
+
 # ------------------------------------------------------------------------------------------- boundaries
 
 
