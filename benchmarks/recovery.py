@@ -316,6 +316,8 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="processes (each compiles its own programs)")
     parser.add_argument("--n-starts", type=int, default=None, help="override FitOptions.n_starts")
     parser.add_argument("--n-candidates", type=int, default=None, help="override FitOptions.n_candidates")
+    parser.add_argument("--fit-seed", type=int, default=None,
+                        help="override FitOptions.seed (the search grid's turn and pixel subsampling)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recovery_cpu"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: few scenes, no result files")
     parser.add_argument("--shard", default="0/1", metavar="K/N", help="every N-th scene from the K-th")
@@ -339,7 +341,8 @@ def main(argv=None) -> int:
         wanted = {int(part) for part in args.indices.split(",")}
         cases = [case for case in cases if case.index in wanted]
     overrides = {key: value for key, value in (("n_starts", args.n_starts),
-                                               ("n_candidates", args.n_candidates)) if value is not None}
+                                               ("n_candidates", args.n_candidates),
+                                               ("seed", args.fit_seed)) if value is not None}
     # Group by structure so each worker reuses its compiled programs.
     cases.sort(key=lambda c: (tuple(p[0] for p in c.placements), c.specular, c.bits, c.views))
     start = time.perf_counter()

@@ -604,7 +604,8 @@ EXCHANGE_GAIN = 1e-4
 # A solve of a start or of an exchange move whose cost is still this fraction above the best solution's
 # after `lightfit.solver.ABANDON_AFTER` steps is given up: it would not be kept. A start in a wrong basin
 # takes the longest to converge (40-100 steps where the global basin's start takes 10-30, in directional +
-# point rigs on a sphere), and solving such starts to the end was most of a multi-light fit's steps.
+# point rigs on a sphere), and solving such starts to the end was most of a multi-light fit's steps. Only
+# once the best is adequate (`solve_from_starts`): a start is never given up in favour of a rejected fit.
 ABANDON_MARGIN = 0.25
 
 
@@ -672,9 +673,13 @@ def solve_from_starts(member: EngineInput, rigs: LightRig, materials: Material, 
         param = _tree_select(searching | exchanging, start, anchor(best_rig, best_material))
         current = problem.with_weights(weights)
         # A start or exchange move still far above the best solution after a few steps is given up (it
-        # would not be kept; the first solve has no best to catch). The re-weighting solve, from the best
-        # itself, always runs to its end.
-        abandon = jnp.where(searching | exchanging, (1.0 + abandon_margin) * best_cost, jnp.inf)
+        # would not be kept; the first solve has no best to catch), but only once that best is adequate:
+        # while it is not, the start that reaches the global basin may be the slow one, and it is solved
+        # to its end (recovery scenes 242 and 262, three area lights: abandoned after ten steps 25% above
+        # an inadequate best, the global basin was lost). The re-weighting solve, from the best itself,
+        # always runs to its end.
+        abandon = jnp.where((searching | exchanging) & (best_misfit <= threshold),
+                            (1.0 + abandon_margin) * best_cost, jnp.inf)
         param, theta, cost, r, status, taken, history = solve_one(current, param, options, abandon)
         misfit = misfit_ratio(current, r, free.size)
         better = jnp.where(searching, cost < best_cost,
