@@ -706,9 +706,9 @@ def fit_shadowed(mesh: Mesh, problem: Problem, free: FreeParameters, *, options:
     from a round 0 on only the pixels that no candidate light of the search shadows (`unshadowed_pixels`:
     there the search's scores are exact) and the better outcome is kept (`_second_attempt`: compared on the
     same pixels, each with its own visibility; a success unless the other basin is clearly lower). Of the 20
-    shadowed recovery scenes (tori, one blob; 2-4 lights) whose fit was not a success, 14 reached the global
-    basin this way (`benchmarks/results/recovery_cpu-s21-shadowed.md`). It can still fail where those pixels
-    do not tell the lights apart (a light that mostly lights the parts that can be shadowed).
+    shadowed recovery scenes (tori, one blob; 2-4 lights) that the first attempt left outside the global
+    basin, 14 reached it this way (`benchmarks/results/recovery_cpu-s21.md`). It can still fail where those
+    pixels do not tell the lights apart (a light that mostly lights the parts that can be shadowed).
     """
     if not problem.effects.shadows:
         raise InvalidSceneError("fit_shadowed: the problem's effects have shadows off")
@@ -771,9 +771,9 @@ def _second_attempt(mesh: Mesh, problem: Problem, free: FreeParameters, options:
     return result, keep if take_second else first_keep, first_solves + solves, words
 
 
-@functools.partial(jit, static_argnames="free")
-def _chi2_program(problem: Problem, free: FreeParameters, rig: LightRig, material: Material) -> jax.Array:
-    del free  # the key: the problem's structure is the fit's
+@jit
+def _plain_chi2(problem: Problem, rig: LightRig, material: Material) -> jax.Array:
+    """The chi-square of ``rig``/``material`` on ``problem``'s rows and weights (no robust loss)."""
     return jnp.sum(whitened(problem, model_values(problem, rig, material), None, 0.0) ** 2)
 
 
@@ -790,10 +790,8 @@ def common_chi2(mesh: Mesh, problem: Problem, first: FitResult, second: FitResul
     keep = first_keep & second_keep
     values = []
     for visibility, result in ((first_visibility, first), (second_visibility, second)):
-        scored = with_shadow_state(problem, visibility, keep)
-        chi2 = float(_chi2_program(scored, None, result.rig, result.material)) \
-            if np.all(np.isfinite(result.values)) else float("inf")
-        values.append(chi2 if np.isfinite(chi2) else float("inf"))
+        chi2 = float(_plain_chi2(with_shadow_state(problem, visibility, keep), result.rig, result.material))
+        values.append(chi2 if np.isfinite(chi2) else float("inf"))  # a non-finite solution loses
     return values[0], values[1], int(np.count_nonzero(keep))
 
 

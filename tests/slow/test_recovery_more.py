@@ -17,3 +17,15 @@ def test_randomized_recovery_more(index):
     row = search.recovery.run_case(cases[index])
     assert not row["wrong_success"], row
     assert row["global_basin"], row
+
+
+@pytest.mark.parametrize("index", [242, 262, 45])
+def test_recovery_scenes_that_regressed(index):
+    """Scenes of the seed-2026 draw (benchmarks/recovery.py) that a change once broke: 242 and 262 (three
+    area lights on an ellipsoid) lost their global basin when starts were given up on behind an inadequate
+    best; 45 (a torus, four lights) was a wrong success with its lit set still changing."""
+    case = search.recovery.draw_cases(index + 1, seed=2026)[index]
+    row = search.recovery.run_case(case)
+    assert not row["wrong_success"], row
+    if index != 45:  # 45 is not found (see benchmarks/results/recovery_cpu-s21.md), only not called success
+        assert row["global_basin"] and row["success"], row
