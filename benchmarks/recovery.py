@@ -267,7 +267,10 @@ def run_case(case: Case, options_overrides: dict | None = None, *, steady: bool 
                 starts=result.starts, steps=result.steps, fit_s=fit_s, steady_fit_s=steady_fit_s,
                 shadows_unstable=any("lit set still changed" in flag for flag in result.flags),
                 second_attempt=next((("kept" if "the second is kept" in word else "tried")
-                                     for word in result.held if "second attempt (" in word), ""))
+                                     for word in result.held if "second attempt (" in word), ""),
+                turned_search=",".join(("kept" if "the second is kept" in word else "tried")
+                                       for word in result.held
+                                       if word.startswith("search: fitted again with the grid turned")))
 
 
 def _worker(args):

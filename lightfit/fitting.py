@@ -278,8 +278,8 @@ def _run_group(members: list[EngineInput], free: FreeParameters, options: FitOpt
 def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameters], *,
               options: FitOptions = FitOptions(), initial_rigs: list[LightRig | None] | None = None,
               templates: list[tuple | None] | None = None, noises: list[NoiseModel | None] | None = None,
-              helds: list[tuple[str, ...]] | None = None, devices=None, progress=None, _area_round: int = 0
-              ) -> tuple[list[FitResult | Exception], BatchStats]:
+              helds: list[tuple[str, ...]] | None = None, devices=None, progress=None, _area_round: int = 0,
+              _search_round: int = 0) -> tuple[list[FitResult | Exception], BatchStats]:
     """Fit many independent problems, grouped by static structure, each group one compiled vmapped program.
 
     Args:
@@ -363,8 +363,76 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
     used = sum(problems[i].num_used for i in members)
     stats = BatchStats(groups=len(groups), members=count, padding_fraction=1.0 - used / max(padded, 1),
                        devices=len(devices), solve_s=solve_s, assess_s=time.perf_counter() - assess_start)
+    if _search_round == 0:
+        outcomes = _turned_searches(outcomes, problems, frees, options, initial_rigs, templates, noises,
+                                    helds, devices)
     outcomes = _refine_area_grids(outcomes, problems, frees, options, noises, helds, devices, _area_round)
     return outcomes, stats
+
+
+# ------------------------------------------------------------------------------------------ searches again
+
+# `FitOptions.search_turns`: a fit without a guess that is not a success is fitted again with the search's
+# direction grid turned (``FitOptions.seed`` + 1, + 2, ...: the Fibonacci set turned about the camera-side
+# axis, so its directions fall between the first grid's), each time while it still fails. The 8 convex
+# scenes of the recovery draw that missed the global basin at seed 0 all reached it at seed 2, 5 of them at
+# seed 1 (`benchmarks/results/recovery_cpu-s21.md`): a light whose basin the first grid straddles is found
+# by another. Each turn is its own compiled program (the grid is static): a failing fit pays its
+# compilation.
+
+
+def _turned_searches(outcomes: list, problems: list[Problem], frees: list[FreeParameters],
+                     options: FitOptions, initial_rigs: list, templates: list, noises: list, helds: list,
+                     devices) -> list:
+    """`fit_batch`'s step after the engine: members fitted without a guess (and without cast shadows, whose
+    fits have their own second attempt, `fit_shadowed`) that are not a success are fitted again with the
+    search's grid turned, up to ``options.search_turns`` times while they still fail; each keeps the better
+    of its fits (`_better_attempt`) and says so in its ``held`` words."""
+    for turn in range(1, options.search_turns + 1):
+        failing = [index for index, outcome in enumerate(outcomes)
+                   if isinstance(outcome, FitResult) and not outcome.success and initial_rigs[index] is None
+                   and not problems[index].effects.shadows]
+        if not failing:
+            break
+        # (the kept fits' area-light grids are refined after all turns, `_refine_area_grids`)
+        turned = dataclasses.replace(options, seed=options.seed + turn, area_grid_bias=None)
+        again, _ = fit_batch([problems[i] for i in failing], [frees[i] for i in failing], options=turned,
+                             templates=[templates[i] for i in failing], noises=[noises[i] for i in failing],
+                             helds=[helds[i] for i in failing], devices=devices, _search_round=turn)
+        for index, retry in zip(failing, again, strict=True):
+            if isinstance(retry, FitResult):
+                outcomes[index] = _better_attempt(outcomes[index], retry, f"grid turned (seed {turned.seed})")
+    return outcomes
+
+
+def _better_attempt(first: FitResult, second: FitResult, how: str) -> FitResult:
+    """Of two fits of one problem (the same rows), the one to keep, with words in its ``held``: a success,
+    unless the other's chi-square is lower by more than the 99.9% quantile (of a chi-square with as many
+    degrees of freedom as parameters): that basin contradicts it, and neither is a success; else the lower
+    chi-square."""
+    result, take_second = _kept_attempt(first, second, first.chi2, second.chi2, "")
+    words = (f"search: fitted again with the {how} after '{first.status}': the "
+             f"{'second' if take_second else 'first'} is kept (chi-square {second.chi2:.6g} against "
+             f"{first.chi2:.6g})",)
+    return dataclasses.replace(result, held=tuple(result.held) + words, time_s=first.time_s + second.time_s)
+
+
+def _kept_attempt(first: FitResult, second: FitResult, first_chi2: float, second_chi2: float, where: str
+                  ) -> tuple[FitResult, bool]:
+    """Which of two fits of one problem to keep, given chi-squares comparable between them (``where``: on
+    which rows, in words, or empty), and whether it is the second (`_better_attempt`'s rule)."""
+    margin = float(chi2_quantile_999(len(second.names)))
+    take_second = second_chi2 < first_chi2
+    if second.success != first.success:  # the success, unless the other basin beats it clearly
+        take_second = (second_chi2 <= first_chi2 + margin) if second.success \
+            else (first_chi2 > second_chi2 + margin)
+    result, kept, other = (second, second_chi2, first_chi2) if take_second \
+        else (first, first_chi2, second_chi2)
+    if result.success and kept > other + margin:
+        result = dataclasses.replace(result, success=False, status=(
+            f"inadequate: another basin (another attempt) reaches a chi-square {kept - other:.4g} "
+            f"lower{where} (more than the 99.9% quantile, {margin:.4g})"))
+    return result, take_second
 
 
 # ------------------------------------------------------------------------------------------ area-light grids
@@ -753,21 +821,12 @@ def _second_attempt(mesh: Mesh, problem: Problem, free: FreeParameters, options:
                                                   min_solves=min(2, options.shadow_rounds))
     second = _unsettled(second, solves, stable)
     first_chi2, second_chi2, common = common_chi2(mesh, problem, first, second, options.shadow_margin_deg)
-    margin = float(chi2_quantile_999(len(second.names)))
-    take_second = second_chi2 < first_chi2
-    if second.success != first.success:  # the success, unless the other basin beats it clearly
-        take_second = (second_chi2 <= first_chi2 + margin) if second.success \
-            else (first_chi2 > second_chi2 + margin)
+    result, take_second = _kept_attempt(first, second, first_chi2, second_chi2,
+                                        f" on the same {common} pixels")
     words = (f"; a second attempt ({solves} solve(s)) started on the {used} pixels no candidate light "
              f"shadows, after the first ({first_solves} solve(s)) ended '{first.status}': the "
              f"{'second' if take_second else 'first'} is kept (chi-square {second_chi2:.6g} against "
              f"{first_chi2:.6g} on the {common} pixels both keep)")
-    result, kept, other = (second, second_chi2, first_chi2) if take_second \
-        else (first, first_chi2, second_chi2)
-    if result.success and kept > other + margin:
-        result = dataclasses.replace(result, success=False, status=(
-            f"inadequate: another basin (the other attempt) reaches a chi-square {kept - other:.4g} lower on "
-            f"the same {common} pixels (more than the 99.9% quantile, {margin:.4g})"))
     return result, keep if take_second else first_keep, first_solves + solves, words
 
 

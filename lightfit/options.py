@@ -103,6 +103,10 @@ class FitOptions:
             refines it after the fit until its quadrature moves no fitted parameter by more than ``z``
             standard errors (`lightfit.fitting.area_grid_bias`; each refinement solves again from the
             solution: accuracy at a cost in time, e.g. 4.6 -> 216 s at 512² for z = 0.3). Host-only.
+        search_turns: a fit without a guess (and without cast shadows) that is not a success is fitted again
+            with the search's direction grid turned (``seed`` + 1, + 2, ...), up to this many times while
+            it fails, keeping the better fit (`lightfit.fitting._turned_searches`); 0 turns it off. Each turn
+            compiles its own program, so a failing fit costs more time. Host-only.
     """
 
     solver: SolverName = "lm"
@@ -125,6 +129,7 @@ class FitOptions:
     shadow_margin_deg: float = 1.0
     edge_band: int = 1
     area_grid_bias: float | None = None
+    search_turns: int = 2
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -139,6 +144,8 @@ class FitOptions:
         if self.robust is not None and self.robust not in ROBUST_LOSSES:
             raise InvalidSceneError(f"fit: robust must be None or one of {ROBUST_LOSSES}, "
                                     f"got {self.robust!r}")
+        if self.search_turns < 0:
+            raise InvalidSceneError(f"fit: search_turns must be >= 0, got {self.search_turns}")
         if self.max_steps < 1 or self.n_starts < 1 or self.n_candidates < 1:
             raise InvalidSceneError("fit: max_steps, n_starts and n_candidates must be >= 1")
         if self.accept_chi2 is not None and not self.accept_chi2 > 0:
@@ -169,9 +176,10 @@ class FitOptions:
 
     def for_engine(self) -> FitOptions:
         """These options with the host-only ``edge_band`` (used when pixels are gathered, never on the
-        device) and ``area_grid_bias`` (a check after the program) at their defaults, so that they are not
-        part of the compiled program's key."""
-        return dataclasses.replace(self, edge_band=FitOptions.edge_band, area_grid_bias=None)
+        device), ``area_grid_bias`` (a check after the program) and ``search_turns`` (fits after it) at
+        their defaults, so that they are not part of the compiled program's key."""
+        return dataclasses.replace(self, edge_band=FitOptions.edge_band, area_grid_bias=None,
+                                   search_turns=FitOptions.search_turns)
 
     def tolerances(self, dtype) -> tuple[float, float]:
         double = jnp.dtype(dtype) == jnp.float64

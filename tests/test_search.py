@@ -405,3 +405,35 @@ def test_the_search_unrolled_for_accelerators_scores_and_picks_as_on_the_cpu(dea
     assert finite.sum() >= 2 and np.array_equal(finite, np.isfinite(unrolled_costs))
     np.testing.assert_allclose(unrolled_costs[finite], rolled_costs[finite], rtol=1e-4)
     np.testing.assert_allclose(unrolled_lights[finite], rolled_lights[finite], atol=1e-5)
+
+
+def _result(success: bool, chi2: float, status: str = "converged") -> lf.FitResult:
+    """A bare `FitResult` with the fields `_better_attempt` reads (one fitted parameter)."""
+    one = np.ones(1)
+    return lf.FitResult(rig=lf.LightRig([], lf.AmbientLight(0.1)), material=lf.Material(), names=("a",),
+                        values=one, std=one, constrained=one.astype(bool), covariance=np.eye(1),
+                        correlation=np.eye(1), direction_std_deg=(), cost=0.5 * chi2, chi2=chi2,
+                        reduced_chi2=chi2 / 100.0, ndata=101, nfree=100, status=status, success=success,
+                        steps=1, starts=1, flags=(), held=("h",), time_s=1.0, solver="lm",
+                        linear_solver="structured", precision="float32", noise_known=True)
+
+
+def test_the_better_of_two_searches_is_kept_and_a_contradicted_success_is_not_one():
+    """`lightfit.fitting._better_attempt` (the turned-grid searches and the shadowed second attempt's rule):
+    a success is kept unless the other fit's chi-square is lower by more than the 99.9% quantile of a
+    chi-square with as many degrees of freedom as parameters (10.8 for one); of two failures the lower."""
+    from lightfit.fitting import _better_attempt
+
+    failed = _result(False, 150.0, "inadequate: reduced chi-square 1.5")
+    kept = _better_attempt(failed, _result(True, 100.0), "grid turned (seed 1)")
+    assert kept.success and kept.chi2 == 100.0 and kept.time_s == 2.0
+    assert kept.held[-1].startswith("search: fitted again with the grid turned (seed 1)")
+    assert "the second is kept" in kept.held[-1]
+    near = _better_attempt(_result(False, 95.0, "inadequate: x"), _result(True, 100.0), "grid")
+    assert near.success and near.chi2 == 100.0  # 5 above the failure: within the quantile
+    contradicted = _better_attempt(_result(False, 80.0, "inadequate: x"), _result(True, 100.0), "grid")
+    assert not contradicted.success and contradicted.chi2 == 80.0
+    assert "the first is kept" in contradicted.held[-1]
+    both = _better_attempt(_result(False, 120.0, "inadequate: a"), _result(False, 130.0, "inadequate: b"),
+                           "grid")
+    assert not both.success and both.chi2 == 120.0

@@ -29,3 +29,15 @@ def test_recovery_scenes_that_regressed(index):
     assert not row["wrong_success"], row
     if index != 45:  # 45 is not found (see benchmarks/results/recovery_cpu-s21.md), only not called success
         assert row["global_basin"] and row["success"], row
+
+
+@pytest.mark.parametrize("index", [9, 225])
+def test_a_turned_search_grid_finds_what_the_first_missed(index):
+    """Convex scenes of the seed-2026 draw that the first search leaves outside the global basin (9: an
+    ellipsoid under a directional light at the terminator and two point lights; 225: a sphere, a directional
+    and two area lights): `lightfit.fitting._turned_searches` fits them again with the grid turned, and
+    the turned fit is kept."""
+    case = search.recovery.draw_cases(index + 1, seed=2026)[index]
+    row = search.recovery.run_case(case)
+    assert row["global_basin"] and row["success"], row
+    assert "kept" in row["turned_search"], row
