@@ -131,7 +131,9 @@ def test_easy_capture_costs_one_solve_and_matches_a_full_search(sphere):
 
     quick, _ = fit(lf.FitOptions())
     full, compiled_full = fit(lf.FitOptions(search_misfit=1e-6))
-    strict, compiled_strict = fit(lf.FitOptions(accept_chi2=0.5))
+    # (search_turns=0: a fit that is not a success is otherwise fitted again with the search grid turned,
+    # each turn a program of its own, `lightfit.fitting._turned_searches`)
+    strict, compiled_strict = fit(lf.FitOptions(accept_chi2=0.5, search_turns=0))
     encoded, compiled_encoded = fit(lf.FitOptions(), dataclasses.replace(noise, srgb=True))
     assert encoded.success and encoded.chi2 == pytest.approx(quick.chi2, rel=1e-5)
     assert compiled_encoded == [], compiled_encoded

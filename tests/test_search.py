@@ -275,6 +275,9 @@ def test_a_fit_the_data_contradict_is_not_a_success(tmp_path):
     assert not result.success
     assert result.reduced_chi2 > float(lf.FitOptions().reduced_chi2_limit(result.nfree))
     assert f"{result.reduced_chi2:.3g}" in result.status
+    # searched again with the grid turned twice (seed 1, then 2), and still not a success
+    turned = [word for word in result.held if word.startswith("search: fitted again with the grid turned")]
+    assert [("seed 1" in turned[0]), ("seed 2" in turned[-1]), len(turned)] == [True, True, 2], result.held
 
 
 def test_cli_exits_1_on_an_inadequate_fit(tmp_path, capsys):
