@@ -374,11 +374,11 @@ def fit_batch(problems: list[Problem], free: FreeParameters | list[FreeParameter
 
 # `FitOptions.search_turns`: a fit without a guess that is not a success is fitted again with the search's
 # direction grid turned (``FitOptions.seed`` + 1, + 2, ...: the Fibonacci set turned about the camera-side
-# axis, so its directions fall between the first grid's), each time while it still fails. The 8 convex
-# scenes of the recovery draw that missed the global basin at seed 0 all reached it at seed 2, 5 of them at
-# seed 1 (`benchmarks/results/recovery_cpu-s21.md`): a light whose basin the first grid straddles is found
-# by another. Each turn is its own compiled program (the grid is static): a failing fit pays its
-# compilation.
+# axis, so its directions fall between the first grid's), each time while it still fails. Of the 8 convex
+# scenes of the recovery draw that missed the global basin at seed 0, 5 reached it at seed 1 and all 8 at
+# seed 2 on a 16-core Xeon; with these turns 7 of 8 did on the 2-core EPYC (the machines' rounding differs;
+# `benchmarks/results/recovery_cpu-s21.md`). A light whose basin one grid straddles is found by another.
+# Each turn is its own compiled program (the grid is static): a failing fit pays its compilation.
 
 
 def _turned_searches(outcomes: list, problems: list[Problem], frees: list[FreeParameters],
