@@ -157,14 +157,10 @@ def _scored_problems(problem, mesh, truth_rig, fitted_rig, margin_deg: float):
     0.1 degree of the truth measured 1788 above it (scene 158)."""
     if not problem.effects.shadows:
         return problem, problem, 0
-    from lightfit.fitting import shadow_state, with_shadow_state
+    from lightfit.fitting import on_common_rows
 
-    valid = np.asarray(problem.valid)
-    truth_visibility, truth_keep = shadow_state(mesh, problem, truth_rig, valid, margin_deg)
-    fitted_visibility, fitted_keep = shadow_state(mesh, problem, fitted_rig, valid, margin_deg)
-    keep = truth_keep & fitted_keep
-    return (with_shadow_state(problem, truth_visibility, keep),
-            with_shadow_state(problem, fitted_visibility, keep), int(valid.sum() - keep.sum()))
+    truth, fitted = on_common_rows(mesh, problem, truth_rig, fitted_rig, margin_deg)
+    return truth, fitted, int(np.asarray(problem.valid).sum() - np.asarray(truth.valid).sum())
 
 
 @functools.cache

@@ -683,15 +683,16 @@ UNSHADOWED_MAX_PIXELS = 4096
 UNSHADOWED_MIN_PIXELS_PER_PARAMETER = 10
 
 
-def unshadowed_pixels(mesh: Mesh, problem: Problem, kinds: tuple[str, ...], count: int) -> np.ndarray:
+def unshadowed_pixels(mesh: Mesh, problem: Problem, kinds: tuple[str, ...], count: int, seed: int = 0
+                      ) -> np.ndarray:
     """``(P,)`` bool: real pixels of ``problem`` that no candidate light of the search shadows: directional
-    lights toward the search's Fibonacci set of ``count`` directions (`lightfit.init.fibonacci_directions`
-    within `lightfit.init.SEARCH_CONE_DEG` of the camera side) and, when ``kinds`` has point or area lights,
+    lights toward the search's grid of ``count`` directions at ``seed`` (`lightfit.init.search_grid`) and,
+    when ``kinds`` has point or area lights,
     point lights at `UNSHADOWED_RUNGS` radii toward the same directions (an area light by its center).
     On those pixels the shading without cast shadows is exact for every candidate rig the search scores,
     whatever the lights' visibility. At most `UNSHADOWED_MAX_PIXELS` of them are traced (evenly spaced);
     the others are left out. Host NumPy (ray casting, `lightfit.shadows.never_shadowed`)."""
-    from lightfit.init import SEARCH_CONE_DEG, fibonacci_directions
+    from lightfit.init import search_grid
     from lightfit.shadows import never_shadowed
 
     valid = np.asarray(problem.valid)
@@ -699,9 +700,7 @@ def unshadowed_pixels(mesh: Mesh, problem: Problem, kinds: tuple[str, ...], coun
     traced = real[np.linspace(0, len(real) - 1, UNSHADOWED_MAX_PIXELS).astype(int)] \
         if len(real) > UNSHADOWED_MAX_PIXELS else real
     surface = problem.gbuffer.surface
-    side = np.sum(np.asarray(surface.view_dir, np.float64)[real], axis=0)
-    side = side / max(float(np.linalg.norm(side)), 1e-12)
-    directions = np.asarray(fibonacci_directions(count, jnp.asarray(side), SEARCH_CONE_DEG), np.float64)
+    directions = np.asarray(search_grid(problem, count, seed), np.float64)
     lights = [DirectionalLight(direction=d) for d in directions]
     if any(kind in ("point", "area") for kind in kinds):
         center, radius = np.asarray(problem.center, np.float64), float(problem.length_scale)
@@ -810,7 +809,7 @@ def _second_attempt(mesh: Mesh, problem: Problem, free: FreeParameters, options:
     (`common_chi2`); a success whose chi-square there is above the other's by more than the 99.9% quantile
     (of a chi-square with as many degrees of freedom as parameters) is contradicted by that basin and is
     not kept as a success (recovery scene 45)."""
-    rows = unshadowed_pixels(mesh, problem, free.kinds, options.n_candidates)
+    rows = unshadowed_pixels(mesh, problem, free.kinds, options.n_candidates, options.seed)
     used = int(np.count_nonzero(rows))
     if used < UNSHADOWED_MIN_PIXELS_PER_PARAMETER * free.size:
         return first, first_keep, first_solves, (
@@ -843,15 +842,26 @@ def common_chi2(mesh: Mesh, problem: Problem, first: FitResult, second: FitResul
     neither solution's shadow edges (visibility flipping within ``margin_deg``) leave out. Their own
     chi-squares are not comparable: each was taken on its own rows, without the pixels its own
     shadows disputed."""
-    valid = np.asarray(problem.valid)
-    first_visibility, first_keep = shadow_state(mesh, problem, first.rig, valid, margin_deg)
-    second_visibility, second_keep = shadow_state(mesh, problem, second.rig, valid, margin_deg)
-    keep = first_keep & second_keep
     values = []
-    for visibility, result in ((first_visibility, first), (second_visibility, second)):
-        chi2 = float(_plain_chi2(with_shadow_state(problem, visibility, keep), result.rig, result.material))
+    scored = on_common_rows(mesh, problem, first.rig, second.rig, margin_deg)
+    for on_rows, result in zip(scored, (first, second), strict=True):
+        chi2 = float(_plain_chi2(on_rows, result.rig, result.material))
         values.append(chi2 if np.isfinite(chi2) else float("inf"))  # a non-finite solution loses
-    return values[0], values[1], int(np.count_nonzero(keep))
+    return values[0], values[1], int(np.count_nonzero(np.asarray(scored[0].valid)))
+
+
+def on_common_rows(mesh: Mesh, problem: Problem, first: LightRig, second: LightRig, margin_deg: float
+                   ) -> tuple[Problem, Problem]:
+    """``problem`` twice, shaded with ``first``'s and with ``second``'s lights' visibility, on the same rows:
+    the real pixels where neither rig's visibility flips within ``margin_deg`` (`shadow_state`). Visibility
+    is binary, so a pixel on a shadow edge that a tiny move flips adds its whole lit intensity to a
+    chi-square: scoring two rigs on all pixels, or each on its own rows, compares neither fairly."""
+    valid = np.asarray(problem.valid)
+    first_visibility, first_keep = shadow_state(mesh, problem, first, valid, margin_deg)
+    second_visibility, second_keep = shadow_state(mesh, problem, second, valid, margin_deg)
+    keep = first_keep & second_keep
+    return (with_shadow_state(problem, first_visibility, keep),
+            with_shadow_state(problem, second_visibility, keep))
 
 
 def _unsettled(result: FitResult, solves: int, stable: bool) -> FitResult:

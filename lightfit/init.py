@@ -163,6 +163,13 @@ def place_light(template, direction: jnp.ndarray, distance: jnp.ndarray, center:
                      samples_per_side=template.samples_per_side)
 
 
+def search_grid(problem: Problem, count: int, seed: int) -> jnp.ndarray:
+    """The search's ``(count, 3)`` grid directions: a Fibonacci set within `SEARCH_CONE_DEG` of the camera
+    side (the mean view direction of the problem's real pixels), turned about it by ``0.618 seed`` turns."""
+    camera_side = safe_normalize(jnp.sum(problem.gbuffer.surface.view_dir * problem.valid[:, None], axis=0))
+    return fibonacci_directions(count, camera_side, SEARCH_CONE_DEG, turn=0.618034 * seed)
+
+
 def light_direction_table(problem: Problem, count: int, seed: int, mirrored: bool = False) -> jnp.ndarray:
     """``(2 + count, 3)`` unit directions from the object toward candidate lights: the two closed-form
     directions, then a Fibonacci set of ``count`` within `SEARCH_CONE_DEG` of the camera side, turned about
@@ -174,10 +181,7 @@ def light_direction_table(problem: Problem, count: int, seed: int, mirrored: boo
     highlights (and shadows) tell them apart, and a search over one side would miss the true one half of
     the time."""
     lambertian, highlight = closed_form_directions(problem)
-    valid = problem.valid[:, None]
-    camera_side = safe_normalize(jnp.sum(problem.gbuffer.surface.view_dir * valid, axis=0))
-    grid = fibonacci_directions(count, camera_side, SEARCH_CONE_DEG, turn=0.618034 * seed)
-    table = jnp.concatenate([jnp.stack([lambertian, highlight]), grid])
+    table = jnp.concatenate([jnp.stack([lambertian, highlight]), search_grid(problem, count, seed)])
     return jnp.concatenate([table, -table]) if mirrored else table
 
 
